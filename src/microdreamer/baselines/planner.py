@@ -1,0 +1,142 @@
+"""Geodesic planner: follow the distance field downhill with proportional control.
+
+It proves each layout is solvable with the given physics and is the best controller
+before the agent trains. It reads only the environment's layout, target and current
+position (privileged state), never the images.
+
+At each step the planner looks at the geodesic distance field of the target, finds the
+direction of steepest descent a few swarm radii ahead (a look-ahead point on the path),
+turns it into a desired velocity (proportional to the remaining distance, saturated),
+and picks the discrete action whose *calibrated* drift (the physics' per-PZT gains and
+bias, scaled by drive) best matches it. For continuous actions it drives the PZT whose
+drift best aligns, with amplitude from the proportional law.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..envs import MicroRobotEnv
+
+
+@dataclass
+class GeodesicPlanner:
+    """Proportional controller on the geodesic distance field.
+
+    Args:
+        lookahead_radii: how far ahead on the path to aim, in swarm radii.
+        gain: proportional gain (1/s): desired speed = gain * remaining distance.
+        wall_margin: extra clearance (in radii) the aim point keeps from the walls.
+    """
+
+    lookahead_radii: float = 3.0
+    gain: float = 2.0
+    wall_margin: float = 0.5
+
+    def act(self, env: MicroRobotEnv) -> int | np.ndarray:
+        """The action for the env's current state."""
+        s = env.state
+        layout = env.layout
+        # Fields for the nominal swarm radius (cached per target), not the current one.
+        nominal = env.physics_cfg.radius_um / layout.um_per_px
+        field = layout.distance_field(env.target, nominal * (1 + self.wall_margin))
+        if not np.isfinite(field[int(round(s.y)), int(round(s.x))]):
+            field = layout.distance_field(env.target, nominal)
+        aim = self._aim_point(field, s.x, s.y, env)
+        dx, dy = aim[0] - s.x, aim[1] - s.y
+        remaining = math.hypot(env.target[0] - s.x, env.target[1] - s.y)
+        return self._best_action(env, dx, dy, remaining)
+
+    def _aim_point(self, field: np.ndarray, x: float, y: float,
+                   env: MicroRobotEnv) -> np.ndarray:
+        """Walk downhill on the field for ``lookahead`` px, 8-neighbour steps."""
+        h, w = field.shape
+        cx, cy = int(round(x)), int(round(y))
+        steps = max(1, int(self.lookahead_radii * env.radius_px))
+        for _ in range(steps):
+            best = field[cy, cx]
+            nxt = None
+            for oy in (-1, 0, 1):
+                for ox in (-1, 0, 1):
+                    ny, nx = cy + oy, cx + ox
+                    if 0 <= ny < h and 0 <= nx < w and field[ny, nx] < best:
+                        best, nxt = field[ny, nx], (nx, ny)
+            if nxt is None:
+                break
+            cx, cy = nxt
+        if math.hypot(env.target[0] - x, env.target[1] - y) < steps:
+            return np.asarray(env.target, dtype=np.float64)
+        return np.array([cx, cy], dtype=np.float64)
+
+    def _best_action(self, env: MicroRobotEnv, dx: float, dy: float,
+                     remaining: float) -> int | np.ndarray:
+        norm = math.hypot(dx, dy)
+        if norm < 1e-9:
+            return 0 if env.action_type != "continuous" else np.zeros(env.action_space.shape,
+                                                                      np.float32)
+        ux, uy = dx / norm, dy / norm
+        desired = min(self.gain * remaining, 1e9)  # px/s
+        phys = env.physics
+        radius = env.state.radius_um
+        if env.action_type == "continuous":
+            n = env.physics_cfg.n_pzt
+            f_ref = phys.cfg.freq_ref_hz
+            best_i, best_score = 0, -np.inf
+            for i in range(n):
+                drive = np.zeros((n, 2))
+                drive[:, 0] = f_ref
+                drive[i, 1] = phys.cfg.vpp_ref
+                vx, vy = phys.drive_velocity_px(drive, radius)
+                score = (vx * ux + vy * uy) / max(math.hypot(vx, vy), 1e-9)
+                if score > best_score:
+                    best_i, best_score, speed = i, score, math.hypot(vx, vy)
+            vpp_max = phys.cfg.vpp_range[1]
+            vpp = min(vpp_max, phys.cfg.vpp_ref * math.sqrt(max(desired / max(speed, 1e-9),
+                                                                 0.05)))
+            action = -np.ones((n, 2), np.float32)
+            f_lo, f_hi = phys.cfg.freq_range_hz
+            action[:, 0] = 2 * (f_ref - f_lo) / (f_hi - f_lo) - 1
+            action[best_i, 1] = 2 * vpp / vpp_max - 1
+            return action.reshape(-1)
+        drifts = [phys.drive_velocity_px(env.action_to_drive(a), radius)
+                  for a in range(env.action_space.n)]
+        vmax = max(math.hypot(vx, vy) for vx, vy in drifts)
+        speed = min(desired, vmax)
+        # The action whose calibrated drift is closest to the desired velocity.
+        errors = [math.hypot(vx - ux * speed, vy - uy * speed) for vx, vy in drifts]
+        return int(np.argmin(errors))
+
+
+def run_planner(env: MicroRobotEnv, episodes: int = 20, seed: int = 0,
+                planner: GeodesicPlanner | None = None,
+                record: bool = False) -> dict:
+    """Run the planner for ``episodes``; return success rate, returns, lengths, frames.
+
+    ``record`` keeps the processed frames of the first episode (for a GIF).
+    """
+    planner = planner or GeodesicPlanner()
+    successes, returns, lengths, collisions = [], [], [], []
+    frames: list[np.ndarray] = []
+    for ep in range(episodes):
+        obs, info = env.reset(seed=seed + ep)
+        done, ret, n, col = False, 0.0, 0, 0
+        if record and ep == 0:
+            frames.append(obs["image"])
+        while not done:
+            obs, r, term, trunc, info = env.step(planner.act(env))
+            ret += r
+            n += 1
+            col += int(info.get("collided", False))
+            done = term or trunc
+            if record and ep == 0:
+                frames.append(obs["image"])
+        successes.append(bool(info["is_success"]))
+        returns.append(ret)
+        lengths.append(n)
+        collisions.append(col)
+    return {"success_rate": float(np.mean(successes)), "mean_return": float(np.mean(returns)),
+            "mean_length": float(np.mean(lengths)), "mean_collisions": float(np.mean(collisions)),
+            "episodes": episodes, "frames": frames}

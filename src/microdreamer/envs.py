@@ -1,0 +1,350 @@
+"""Gymnasium environments of simulated microfluidic chips.
+
+Registered ids (``import microdreamer`` registers them)::
+
+    microdreamer/Maze-v0  Vascular-v0  Racetrack-v0  Aneurysm-v0  FlowChannel-v0  FromMask-v0
+
+Each is :class:`MicroRobotEnv` with a layout generator and defaults; every option is a
+``gymnasium.make`` keyword: ``layout_kwargs`` (generator parameters), ``seed`` via reset,
+``reward`` (a :class:`~microdreamer.rewards.RewardConfig` or dict), ``physics`` (a
+:class:`~microdreamer.physics.PhysicsConfig` or dict), ``flow_speed_um_s``,
+``randomize`` (bool or :class:`~microdreamer.physics.Randomization`), ``action_type``
+(``discrete`` | ``levels`` | ``continuous``), ``frame_skip`` and more (see the class).
+
+Observation (the paper's ``S_t = {I, x_a, y_a, x_t, y_t}``): a Dict with ``image``
+(64x64x3 uint8, the processed view: walls black, free white, robot blue, target red),
+``agent_xy`` and ``target_xy`` (float32, position / mask size, in [0, 1]).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, fields
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from . import layouts as layouts_mod
+from .layouts import Layout, LayoutError
+from .physics import FlowField, PhysicsConfig, Randomization, SwarmPhysics
+from .render import ProcessedView
+from .rewards import RewardConfig, flow_reward, navigation_reward
+
+ACTION_TYPES = ("discrete", "levels", "continuous")
+
+
+def _build(cls, value, what: str):
+    if value is None:
+        return cls()
+    if isinstance(value, cls):
+        return value
+    if isinstance(value, dict):
+        known = {f.name for f in fields(cls)}
+        unknown = set(value) - known
+        if unknown:
+            raise ValueError(f"unknown {what} option(s) {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**value)
+    raise TypeError(f"{what} must be a {cls.__name__} or a dict, got {type(value).__name__}")
+
+
+class MicroRobotEnv(gym.Env):
+    """Steer a microbubble swarm to a target in a simulated chip.
+
+    Args:
+        layout: a :class:`Layout`, a generator name (``maze``, ``vascular``, ``racetrack``,
+            ``aneurysm``, ``channel``) or a mask path (PNG/NPY/NPZ).
+        layout_kwargs: keyword arguments of the generator or of ``from_mask``.
+        physics: :class:`PhysicsConfig` or dict of its fields (bench-calibrated default).
+        reward: :class:`RewardConfig` or dict.
+        flow_speed_um_s, flow_pulse_amplitude, flow_pulse_hz: flow (needs inlet/outlet).
+        randomize: domain randomisation per episode (True for the default spreads).
+        action_type: ``discrete`` (0 off, i = PZT i at ``drive_vpp``/``drive_freq_hz``),
+            ``levels`` (PZT x amplitude level x frequency level, plus off) or
+            ``continuous`` (Box [-1, 1]^(2 n_pzt): frequency and amplitude per PZT).
+        frame_skip: camera frames an action is held (4, as the lab found best).
+        max_steps: agent steps before truncation.
+        target_mode: ``layout`` (pick from the layout's targets) or ``around`` (sample a
+            target ``target_distance_um`` from the start through free space, the lab's
+            scheme). ``start_mode``: ``layout`` or ``random`` (anywhere reachable).
+        target_radius_um: the target counts as reached within this distance.
+        terminate_on_collision: end the episode on a collision (Algorithm 1) instead of
+            only when the swarm has shrunk below ``physics.radius_min_um`` (Algorithm 2).
+        obs_size: side of the processed view (the paper's 64).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
+
+    def __init__(self, layout: Layout | str = "maze", layout_kwargs: dict | None = None,
+                 physics: PhysicsConfig | dict | None = None,
+                 reward: RewardConfig | dict | None = None,
+                 flow_speed_um_s: float | None = None,
+                 flow_pulse_amplitude: float | None = None,
+                 flow_pulse_hz: float | None = None,
+                 randomize: bool | Randomization | dict = False,
+                 action_type: str = "discrete", drive_vpp: float = 10.0,
+                 drive_freq_hz: float = 2.5e6, amplitude_levels: int = 3,
+                 frequency_levels: int = 3, frame_skip: int = 4, max_steps: int = 400,
+                 target_mode: str = "layout", target_distance_um: tuple = (60.0, 200.0),
+                 start_mode: str = "layout", target_radius_um: float = 20.0,
+                 terminate_on_collision: bool = False, obs_size: int = 64,
+                 render_mode: str | None = "rgb_array") -> None:
+        super().__init__()
+        self.physics_cfg = _build(PhysicsConfig, physics, "physics")
+        flow_updates = {k: v for k, v in (("flow_speed_um_s", flow_speed_um_s),
+                                          ("flow_pulse_amplitude", flow_pulse_amplitude),
+                                          ("flow_pulse_hz", flow_pulse_hz)) if v is not None}
+        if flow_updates:
+            self.physics_cfg = self.physics_cfg.with_updates(**flow_updates)
+        self.reward_cfg = _build(RewardConfig, reward, "reward")
+        if randomize is True:
+            self.randomization = Randomization.default()
+        elif randomize is False or randomize is None:
+            self.randomization = Randomization()
+        else:
+            self.randomization = _build(Randomization, randomize, "randomize")
+        if action_type not in ACTION_TYPES:
+            raise ValueError(f"action_type '{action_type}' unknown; choose one of {ACTION_TYPES}")
+        if target_mode not in ("layout", "around"):
+            raise ValueError(f"target_mode '{target_mode}' unknown; use 'layout' or 'around'")
+        if start_mode not in ("layout", "random"):
+            raise ValueError(f"start_mode '{start_mode}' unknown; use 'layout' or 'random'")
+        if frame_skip < 1 or max_steps < 1:
+            raise ValueError(f"frame_skip ({frame_skip}) and max_steps ({max_steps}) must be >= 1")
+        lo, hi = self.physics_cfg.vpp_range
+        if not 0 < drive_vpp <= hi:
+            raise ValueError(f"drive_vpp={drive_vpp} outside (0, {hi}] Vpp (physics.vpp_range)")
+        self.layout = self._make_layout(layout, layout_kwargs or {})
+        self.radius_px = self.physics_cfg.radius_um / self.layout.um_per_px
+        self.layout.validate(self.radius_px)
+        flow_on = self.physics_cfg.flow_speed_um_s != 0
+        self.flow = FlowField(self.layout) if flow_on else None
+        self.physics = SwarmPhysics(self.layout, self.physics_cfg, self.flow)
+        self.view = ProcessedView(self.layout.mask, obs_size)
+        self.action_type = action_type
+        self.drive_vpp, self.drive_freq_hz = float(drive_vpp), float(drive_freq_hz)
+        self.frame_skip, self.max_steps = int(frame_skip), int(max_steps)
+        self.target_mode, self.start_mode = target_mode, start_mode
+        self.target_distance_um = tuple(target_distance_um)
+        self.target_radius_px = target_radius_um / self.layout.um_per_px
+        self.terminate_on_collision = terminate_on_collision
+        self.render_mode = render_mode
+        h, w = self.layout.shape
+        self._size = np.array([w, h], dtype=np.float32)
+        self._diag = math.hypot(w, h)
+        n = self.physics_cfg.n_pzt
+        self.observation_space = spaces.Dict({
+            "image": spaces.Box(0, 255, (obs_size, obs_size, 3), np.uint8),
+            "agent_xy": spaces.Box(0.0, 1.0, (2,), np.float32),
+            "target_xy": spaces.Box(0.0, 1.0, (2,), np.float32),
+        })
+        self._drives = self._drive_table(amplitude_levels, frequency_levels)
+        if action_type == "continuous":
+            self.action_space = spaces.Box(-1.0, 1.0, (2 * n,), np.float32)
+        else:
+            self.action_space = spaces.Discrete(len(self._drives))
+        self._image = np.zeros((obs_size, obs_size, 3), np.uint8)
+        self.state = None
+        self.target = np.zeros(2)
+
+    # ------------------------------------------------------------------ set-up
+    @staticmethod
+    def _make_layout(layout: Layout | str, kwargs: dict) -> Layout:
+        if isinstance(layout, Layout):
+            return layout
+        if isinstance(layout, str) and layout in layouts_mod.GENERATORS:
+            try:
+                return layouts_mod.GENERATORS[layout](**kwargs)
+            except TypeError as err:
+                raise ValueError(f"bad layout_kwargs for '{layout}': {err}") from None
+        if isinstance(layout, str):
+            return layouts_mod.from_mask(layout, **kwargs)
+        raise LayoutError(f"layout must be a Layout, a generator name "
+                          f"({sorted(layouts_mod.GENERATORS)}) or a mask path, got {layout!r}")
+
+    def _drive_table(self, amplitude_levels: int, frequency_levels: int) -> np.ndarray:
+        """Discrete actions as (n_actions, n_pzt, 2) drives of (frequency, Vpp)."""
+        n = self.physics_cfg.n_pzt
+        off = np.zeros((1, n, 2))
+        off[..., 0] = self.drive_freq_hz
+        if self.action_type == "levels":
+            lo, hi = self.physics_cfg.vpp_range
+            amps = np.linspace(lo, hi, amplitude_levels)
+            freqs = np.linspace(*self.physics_cfg.freq_range_hz, frequency_levels)
+            table = [off[0]]
+            for i in range(n):
+                for a in amps:
+                    for f in freqs:
+                        d = off[0].copy()
+                        d[i] = (f, a)
+                        table.append(d)
+            return np.stack(table)
+        table = np.repeat(off, n + 1, axis=0)
+        for i in range(n):
+            table[i + 1, i, 1] = self.drive_vpp
+        return table
+
+    def action_to_drive(self, action: Any) -> np.ndarray:
+        """The (n_pzt, 2) drive of (frequency Hz, Vpp) that an action commands."""
+        if self.action_type != "continuous":
+            a = int(np.asarray(action).reshape(()))
+            if not 0 <= a < len(self._drives):
+                raise ValueError(f"action {a} outside Discrete({len(self._drives)})")
+            return self._drives[a]
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        n = self.physics_cfg.n_pzt
+        if a.shape != (2 * n,) or not np.isfinite(a).all():
+            raise ValueError(f"continuous action must be {2 * n} finite values in [-1, 1] "
+                             f"(frequency, amplitude per PZT), got {a}")
+        a = np.clip(a, -1, 1).reshape(n, 2)
+        f_lo, f_hi = self.physics_cfg.freq_range_hz
+        drive = np.empty((n, 2))
+        drive[:, 0] = f_lo + (a[:, 0] + 1) / 2 * (f_hi - f_lo)
+        drive[:, 1] = (a[:, 1] + 1) / 2 * self.physics_cfg.vpp_range[1]
+        if self.physics_cfg.exclusive:
+            keep = int(np.argmax(drive[:, 1]))
+            amp = drive[keep, 1]
+            drive[:, 1] = 0.0
+            drive[keep, 1] = amp
+        return drive
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start an episode; ``options`` may fix ``start`` and ``target`` (x, y) in px."""
+        super().reset(seed=seed)
+        rng = self.np_random
+        cfg = self.randomization.sample(self.physics_cfg, rng)
+        self.physics.set_config(cfg)
+        self.radius_px = cfg.radius_um / self.layout.um_per_px
+        options = options or {}
+        start = options.get("start")
+        start = self._sample_start(rng) if start is None else np.asarray(start, np.float64)
+        target = options.get("target")
+        target = self._sample_target(start, rng) if target is None else np.asarray(target,
+                                                                                  np.float64)
+        self.target = target
+        self.state = self.physics.reset(start[0], start[1], rng)
+        # The geodesic field is computed for the episode's initial swarm radius (cached
+        # per target), not re-solved as the swarm shrinks.
+        self._field = (self.layout.distance_field(target, self.radius_px)
+                       if self.reward_cfg.distance == "geodesic" else None)
+        self.steps = 0
+        self._dist = self._distance()
+        return self._obs(), self._info(False)
+
+    def _reachable(self) -> np.ndarray:
+        labels, _ = self.layout.component_of(self.physics_cfg.radius_um / self.layout.um_per_px)
+        return labels
+
+    def _sample_start(self, rng: np.random.Generator) -> np.ndarray:
+        if self.start_mode == "layout":
+            return self.layout.starts[rng.integers(len(self.layout.starts))].astype(np.float64)
+        labels = self._reachable()
+        t = self.layout.targets
+        ok = labels[np.round(t[:, 1]).astype(int), np.round(t[:, 0]).astype(int)]
+        ys, xs = np.nonzero(labels == ok[0]) if len(ok) else np.nonzero(labels)
+        i = rng.integers(len(xs))
+        return np.array([xs[i], ys[i]], dtype=np.float64)
+
+    def _sample_target(self, start: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        if self.target_mode == "layout":
+            targets = self.layout.targets
+            far = np.hypot(*(targets - start).T) > 2 * self.target_radius_px
+            pool = targets[far] if far.any() else targets
+            return pool[rng.integers(len(pool))].astype(np.float64)
+        labels = self._reachable()
+        sx, sy = int(round(start[0])), int(round(start[1]))
+        ys, xs = np.nonzero(labels == labels[sy, sx])
+        dist_um = np.hypot(xs - start[0], ys - start[1]) * self.layout.um_per_px
+        lo, hi = self.target_distance_um
+        ok = (dist_um >= lo) & (dist_um <= hi)
+        if not ok.any():
+            ok = dist_um >= dist_um.max() * 0.5
+        i = rng.choice(np.flatnonzero(ok))
+        return np.array([xs[i], ys[i]], dtype=np.float64)
+
+    def _distance(self) -> float:
+        """Normalised distance to the target (geodesic or Euclidean)."""
+        s = self.state
+        d = math.hypot(s.x - self.target[0], s.y - self.target[1])
+        if self._field is not None:
+            h, w = self._field.shape
+            g = float(self._field[min(max(int(s.y + 0.5), 0), h - 1),
+                                  min(max(int(s.x + 0.5), 0), w - 1)])
+            # Off the field (the swarm shrank into a gap the nominal swarm cannot pass):
+            # fall back to the straight-line distance.
+            d = g if math.isfinite(g) else d
+        return d / self._diag
+
+    def step(self, action):
+        if self.state is None:
+            raise RuntimeError("call reset() before step()")
+        drive = self.action_to_drive(action)
+        s = self.state
+        collided = pushing = False
+        for _ in range(self.frame_skip):
+            self.physics.step(s, drive)
+            collided |= s.collided
+        if s.on_wall:
+            # Pushing into the wall: the commanded drift points against the wall normal.
+            vx, vy = self.physics.drive_velocity_px(drive, s.radius_um)
+            pushing = vx * s.wall_normal[0] + vy * s.wall_normal[1] < 0
+        self.steps += 1
+        self.radius_px = s.radius_um / self.layout.um_per_px
+        reached = math.hypot(s.x - self.target[0], s.y - self.target[1]) <= self.target_radius_px
+        too_small = s.radius_um < self.physics.cfg.radius_min_um
+        d_prev, d = self._dist, self._distance()
+        self._dist = d
+        rc = self.reward_cfg
+        if self.flow is not None and rc.flow:
+            reward = rc.alpha if reached else flow_reward(
+                d, s.on_wall, pushing, self._central(), rc.mu, rc.kappa, rc.lam,
+                rc.flow_gain, rc.eps) - (rc.beta if collided else 0.0)
+        else:
+            reward = navigation_reward(rc, d, d_prev, reached, collided)
+        terminated = bool(reached or too_small or (collided and self.terminate_on_collision))
+        truncated = bool(self.steps >= self.max_steps and not terminated)
+        info = self._info(reached)
+        info.update(collided=collided, on_wall=s.on_wall, radius_um=s.radius_um)
+        return self._obs(), float(reward), terminated, truncated, info
+
+    def _central(self) -> bool:
+        """True when the swarm is within ``centre_fraction`` of the channel centre."""
+        s = self.state
+        clear = self.layout.clearance
+        iy = min(max(int(round(s.y)), 0), clear.shape[0] - 1)
+        ix = min(max(int(round(s.x)), 0), clear.shape[1] - 1)
+        half = self.layout.half_width[iy, ix]
+        return clear[iy, ix] >= (1 - self.reward_cfg.centre_fraction) * half
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        s = self.state
+        pos = np.array([s.x, s.y], dtype=np.float64)
+        self.view.render(pos, self.radius_px, self.target, self.target_radius_px, out=self._image)
+        return {"image": self._image.copy(),
+                "agent_xy": np.clip(pos / self._size, 0, 1).astype(np.float32),
+                "target_xy": np.clip(self.target / self._size, 0, 1).astype(np.float32)}
+
+    def _info(self, reached: bool) -> dict[str, Any]:
+        return {"is_success": bool(reached), "distance": self._dist, "steps": self.steps}
+
+    def render(self) -> np.ndarray:
+        """The processed view (64x64 RGB) upscaled 4x for viewing."""
+        img = self._image if self.state is not None else self.view.background
+        return np.repeat(np.repeat(img, 4, axis=0), 4, axis=1)
+
+    def config(self) -> dict[str, Any]:
+        """The resolved physics and reward configuration, for run records."""
+        return {"physics": asdict(self.physics_cfg), "reward": asdict(self.reward_cfg),
+                "layout": self.layout.name, "action_type": self.action_type,
+                "frame_skip": self.frame_skip, "max_steps": self.max_steps}
+
+
+def make_from_mask(path: str | None = None, **kwargs) -> MicroRobotEnv:
+    """Entry point of ``microdreamer/FromMask-v0``: ``gymnasium.make(..., path=PNG)``."""
+    if path is None:
+        raise ValueError("microdreamer/FromMask-v0 needs path=: a PNG/NPY/NPZ mask, free "
+                         "space white, e.g. gymnasium.make('microdreamer/FromMask-v0', "
+                         "path='chip.png', layout_kwargs={'um_per_px': 1.0})")
+    return MicroRobotEnv(layout=str(path), **kwargs)

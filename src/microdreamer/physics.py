@@ -1,0 +1,484 @@
+"""Dynamics of an acoustically actuated microbubble swarm in a microfluidic chip.
+
+Units: micrometres and seconds; positions are kept in mask pixels of the layout and
+converted with ``um_per_px``. One :meth:`SwarmPhysics.step` is one camera frame.
+
+Model (sources in ``PHYSICS.md`` of the project notes):
+
+* PZT push. PZT *i* emits a travelling wave; the primary radiation force on a bubble is
+  ``F ~ sigma_e(f) P^2 / (2 rho c^2)`` (a travelling wave pushes along its direction), with
+  ``P ~ Vpp``. The extinction cross-section of a bubble of radius ``R0`` near resonance is
+  ``sigma ~ 4 pi R0^2 / [((f0/f)^2 - 1)^2 + delta^2]`` (Ainslie & Leighton, JASA 126, 2163,
+  2009), ``f0`` the Minnaert frequency ``f0 = 3.28 / R0[m]`` Hz for air in water. A cluster
+  averages the response over a log-normal size distribution. The net effect of PZT *i* is a
+  drift velocity ``gain[i] * (Vpp / vpp_ref)^2 * S(f) / S(f_ref)``, where ``gain[i]`` is a
+  2-vector per PZT fitted to the lab's bench logs (not an ideal unit vector: the real
+  axes are anisotropic) and a persistent ``bias`` velocity is added while any PZT is on.
+* Size. The force on the cluster grows with its projected area (R^2) and the Stokes drag
+  with R (``6 pi mu R v``), so the drift speed scales as ``R / radius_ref``.
+* Overdamped motion (particle Reynolds number << 1): velocity = force / drag, no inertia.
+  Near a wall the mobility drops: Faxen's series for motion parallel to the wall and
+  Brenner's result (in the Bevan & Prieve 2000 approximation) for motion normal to it.
+* Random motion: heavy-tailed (Student-t) displacements per frame, fitted to the logs
+  (acoustic streaming and bubble dynamics dominate; Brownian motion of a 15 um cluster is
+  ~0.03 um per frame and negligible).
+* Latency: the bench responds to a command after ``latency_frames`` frames (camera,
+  processing and switching delays), fitted to the logs.
+* Walls, as in the paper's Algorithm 2: try the move; if it enters a wall retry at half
+  amplitude; otherwise slide along the wall (the normal component removed) and count a
+  collision, which shrinks the swarm. Clusters grow slowly by aggregation.
+* Flow: a :class:`FlowField` derived from the geometry (potential flow between inlet and
+  outlet, solved on the mask) shaped across the channel by the Poiseuille profile
+  ``u = 1.5 U (1 - (2y/w)^2)``, zero at the walls; steady or pulsatile
+  ``U(t) = U0 (1 + A sin(2 pi f_h t))`` (quasi-steady: Womersley ~0.8 on the lab's chips).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+
+import numpy as np
+from scipy import ndimage as ndi
+from scipy.sparse import coo_matrix
+from scipy.sparse.linalg import spsolve
+
+from .layouts import Layout, LayoutError
+
+# Directions of the bench's eight PZTs in image axes (+y down), in the bench's order:
+# 1 down, 2 right, 3 left, 4 up, 5 down-right, 6 down-left, 7 up-right, 8 up-left.
+_S = math.sqrt(0.5)
+BENCH_DIRECTIONS = np.array([[0, 1], [1, 0], [-1, 0], [0, -1],
+                             [_S, _S], [-_S, _S], [_S, -_S], [-_S, -_S]], dtype=np.float64)
+BENCH_DIRECTIONS_4 = BENCH_DIRECTIONS[:4]
+
+# Fitted by benchmarks/calibration.py to the lab's two bench runs (vascular chip, 1 um/px,
+# 33 fps): drift velocity per PZT (um/s) at the reference drive, and the common bias.
+BENCH_GAIN_UM_S = np.array([[26.4, 108.1], [87.7, -8.0], [-61.7, -1.6], [7.6, -41.0],
+                            [68.3, 39.6], [-73.5, 76.6], [51.4, -53.3], [-124.0, -111.7]])
+BENCH_BIAS_UM_S = np.array([-7.0, 10.6])
+
+
+@dataclass
+class PhysicsConfig:
+    """Physical parameters; defaults are calibrated to the lab's bench (1 um per bench px).
+
+    Every field is a plain number or tuple so that the config serialises to YAML.
+    """
+
+    fps: float = 33.0
+    n_pzt: int = 8
+    exclusive: bool = True            # one PZT driven at a time, as on the bench
+    gain_um_s: tuple = tuple(map(tuple, BENCH_GAIN_UM_S))
+    bias_um_s: tuple = tuple(BENCH_BIAS_UM_S)
+    pzt_gain_jitter: float = 0.0      # relative random gain per PZT (domain randomisation)
+    vpp_ref: float = 10.0
+    vpp_range: tuple = (6.0, 14.0)
+    freq_ref_hz: float = 2.5e6
+    freq_range_hz: tuple = (2.1e6, 2.9e6)
+    bubble_radius_um: float = 1.3     # median radius of the cluster's bubbles (f0 ~ 2.5 MHz)
+    bubble_radius_spread: float = 0.25  # log-normal sigma of bubble radii
+    damping: float = 0.2              # total damping constant delta
+    radius_um: float = 15.0           # initial swarm radius
+    radius_ref_um: float = 15.0       # radius at which gain applies
+    radius_min_um: float = 6.0        # the episode ends below this (Algorithm 2)
+    radius_max_um: float = 30.0
+    shrink_on_collision: float = 0.97
+    aggregation_rate: float = 0.01    # relative radius growth per second by aggregation
+    noise_um: float = 0.55            # scale of the per-frame Student-t random displacement
+    noise_dof: float = 1.6            # degrees of freedom (heavy tail)
+    noise_clip_um: float = 60.0       # no single frame jumps farther than this
+    latency_frames: int = 3
+    wall_mobility: bool = True
+    contact_um: float = 1.0           # gap below which the swarm is on the wall
+    flow_speed_um_s: float = 0.0      # mean flow speed U0 (0: no flow)
+    flow_pulse_amplitude: float = 0.0  # A in U0 (1 + A sin(2 pi f_h t))
+    flow_pulse_hz: float = 1.2        # heart-rate-like 60-100 bpm
+    flow_coupling: float = 1.0        # fraction of the local flow speed the swarm takes
+
+    def __post_init__(self) -> None:
+        gain = np.asarray(self.gain_um_s, dtype=np.float64)
+        if self.n_pzt not in (4, 8) and gain.shape[0] != self.n_pzt:
+            raise ValueError(f"n_pzt={self.n_pzt}: give gain_um_s with {self.n_pzt} rows "
+                             "(default layouts exist for 4 and 8 PZTs)")
+        if self.n_pzt == 4 and gain.shape[0] == 8:
+            # Four PZTs on the axes: keep the bench's four axis gains.
+            self.gain_um_s = tuple(map(tuple, gain[:4]))
+        for name in ("fps", "vpp_ref", "freq_ref_hz", "radius_um", "radius_min_um",
+                     "bubble_radius_um", "damping"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"physics.{name} must be > 0, got {getattr(self, name)}")
+        if self.latency_frames < 0:
+            raise ValueError(f"physics.latency_frames must be >= 0, got {self.latency_frames}")
+        if self.radius_min_um >= self.radius_um:
+            raise ValueError(f"physics.radius_min_um ({self.radius_min_um}) must be below "
+                             f"radius_um ({self.radius_um})")
+
+    @classmethod
+    def lab_sim(cls, **overrides) -> PhysicsConfig:
+        """The lab's own kinematic simulator: ideal directions, fast, little noise.
+
+        Reproduces its behaviour for comparison: each PZT moves the swarm along its ideal
+        direction at ~5x the bench's drift, with no bias, latency or wall mobility drop.
+        """
+        n = overrides.get("n_pzt", 8)
+        dirs = BENCH_DIRECTIONS if n == 8 else BENCH_DIRECTIONS_4
+        base = dict(gain_um_s=tuple(map(tuple, dirs * 200.0)), bias_um_s=(0.0, 0.0),
+                    noise_um=0.3, noise_dof=30.0, latency_frames=0, wall_mobility=False,
+                    aggregation_rate=0.0)
+        base.update(overrides)
+        return cls(**base)
+
+    def with_updates(self, **changes) -> PhysicsConfig:
+        """A copy with some fields changed (validated)."""
+        known = {f.name for f in fields(self)}
+        unknown = set(changes) - known
+        if unknown:
+            raise ValueError(f"unknown physics parameter(s) {sorted(unknown)}; known: "
+                             f"{sorted(known)}")
+        return replace(self, **changes)
+
+
+@dataclass
+class Randomization:
+    """Domain randomisation ranges (relative spreads; 0 disables each).
+
+    Sampled per episode: per-PZT gain scale and rotation, bias, resonance (bubble radius),
+    noise scale, flow speed and initial swarm radius.
+    """
+
+    gain: float = 0.0
+    gain_rotation_deg: float = 0.0
+    bias_um_s: float = 0.0
+    resonance: float = 0.0
+    noise: float = 0.0
+    flow: float = 0.0
+    radius: float = 0.0
+
+    @classmethod
+    def default(cls) -> Randomization:
+        """Spreads sized to the variation between the lab's two bench runs."""
+        return cls(gain=0.25, gain_rotation_deg=15.0, bias_um_s=8.0, resonance=0.1,
+                   noise=0.3, flow=0.3, radius=0.2)
+
+    def sample(self, cfg: PhysicsConfig, rng: np.random.Generator) -> PhysicsConfig:
+        """A randomised copy of ``cfg``."""
+        if not any(getattr(self, f.name) for f in fields(self)):
+            return cfg
+        gain = np.asarray(cfg.gain_um_s, dtype=np.float64)
+        scale = 1 + self.gain * rng.uniform(-1, 1, size=(len(gain), 1))
+        angle = np.radians(self.gain_rotation_deg) * rng.uniform(-1, 1, size=len(gain))
+        c, s = np.cos(angle), np.sin(angle)
+        gain = np.stack([c * gain[:, 0] - s * gain[:, 1], s * gain[:, 0] + c * gain[:, 1]], 1)
+        gain = gain * scale
+        bias = np.asarray(cfg.bias_um_s) + self.bias_um_s * rng.uniform(-1, 1, size=2)
+        return replace(
+            cfg, gain_um_s=tuple(map(tuple, gain)), bias_um_s=tuple(bias),
+            bubble_radius_um=cfg.bubble_radius_um * (1 + self.resonance * rng.uniform(-1, 1)),
+            noise_um=cfg.noise_um * (1 + self.noise * rng.uniform(-1, 1)),
+            flow_speed_um_s=cfg.flow_speed_um_s * (1 + self.flow * rng.uniform(-1, 1)),
+            radius_um=cfg.radius_um * (1 + self.radius * rng.uniform(-1, 1)),
+        )
+
+
+def minnaert_frequency_hz(radius_um: np.ndarray | float) -> np.ndarray | float:
+    """Minnaert resonance of an air bubble in water: ``f0 = 3.28 / R0[m]`` Hz."""
+    return 3.28 / (np.asarray(radius_um) * 1e-6)
+
+
+def resonance_response(freq_hz: np.ndarray | float, cfg: PhysicsConfig) -> np.ndarray:
+    """Relative radiation-force response of the cluster at ``freq_hz`` (1 at ``freq_ref_hz``).
+
+    Averages the cross-section ``R0^2 / [((f0/f)^2 - 1)^2 + delta^2]`` over a log-normal
+    bubble-size distribution (median ``bubble_radius_um``, sigma ``bubble_radius_spread``).
+    """
+    radii = cfg.bubble_radius_um * np.exp(cfg.bubble_radius_spread * _GAUSS_NODES)
+    f0 = minnaert_frequency_hz(radii)
+
+    def sigma(f: np.ndarray) -> np.ndarray:
+        f = np.asarray(f, dtype=np.float64)[..., None]
+        return (_GAUSS_WEIGHTS * radii ** 2 / (((f0 / f) ** 2 - 1) ** 2 + cfg.damping ** 2)).sum(-1)
+
+    return sigma(freq_hz) / sigma(cfg.freq_ref_hz)
+
+
+# Gauss-Hermite nodes for the log-normal average (probabilists' convention, normalised).
+_GAUSS_NODES, _GAUSS_WEIGHTS = np.polynomial.hermite_e.hermegauss(15)
+_GAUSS_WEIGHTS = _GAUSS_WEIGHTS / _GAUSS_WEIGHTS.sum()
+
+
+def faxen_parallel(gap_over_radius: float) -> float:
+    """Mobility factor for motion parallel to a plane wall (Faxen's series).
+
+    ``1 - 9/16 a + 1/8 a^3 - 45/256 a^4 - 1/16 a^5`` with ``a = R / (R + gap)``.
+    """
+    a = 1.0 / (1.0 + max(gap_over_radius, 0.0))
+    return 1 - 9 / 16 * a + a ** 3 / 8 - 45 / 256 * a ** 4 - a ** 5 / 16
+
+
+def brenner_normal(gap_over_radius: float) -> float:
+    """Mobility factor for motion normal to a wall (Brenner 1961, Bevan & Prieve 2000 fit).
+
+    ``(6 h^2 + 2 h R) / (6 h^2 + 9 h R + 2 R^2)`` with ``h`` the gap; floored at 0.05 so a
+    swarm in contact can still leave the wall (it is not a rigid sphere).
+    """
+    h = max(gap_over_radius, 0.0)
+    return max((6 * h * h + 2 * h) / (6 * h * h + 9 * h + 2), 0.05)
+
+
+class FlowField:
+    """Flow velocity (um/s per unit mean speed) over a layout, derived from its geometry.
+
+    The direction field is the gradient of a potential solved on the free mask
+    (Laplace equation, potential 1 at the inlet and 0 at the outlet, no flux through the
+    walls), which follows every bend and branch. Its magnitude is shaped across the
+    channel by the Poiseuille profile: at a point at distance ``d`` from the wall in a
+    channel of local half-width ``b``, ``s = 1.5 (1 - (1 - d/b)^2)``, whose mean across
+    the section is 1 and which vanishes at the walls. The field is normalised so that
+    the cross-sectional mean speed at the inlet is 1.
+    """
+
+    def __init__(self, layout: Layout) -> None:
+        if layout.inlet is None or layout.outlet is None or not layout.inlet.any() \
+                or not layout.outlet.any():
+            raise LayoutError(f"layout '{layout.name}' has no inlet/outlet for flow: give "
+                              "inlet= and outlet= edges (from_mask) or use a layout with ports")
+        mask = layout.mask
+        phi = _solve_potential(mask, layout.inlet, layout.outlet)
+        gy, gx = np.gradient(phi)
+        speed = np.hypot(gx, gy)
+        dist = layout.clearance + 0.5
+        half = layout.half_width
+        profile = 1.5 * (1 - (1 - np.clip(dist / half, 0, 1)) ** 2)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ux = np.where(speed > 0, -gx / speed, 0.0)
+            uy = np.where(speed > 0, -gy / speed, 0.0)
+        # Mean speed through a section ~ |grad phi| (flux conservation of potential flow).
+        magnitude = speed * profile
+        ref = np.mean(speed[layout.inlet]) if layout.inlet.any() else 1.0
+        magnitude = magnitude / max(ref, 1e-12)
+        self.vx = np.where(mask, ux * magnitude, 0.0).astype(np.float32)
+        self.vy = np.where(mask, uy * magnitude, 0.0).astype(np.float32)
+        self.potential = phi
+
+    def at(self, x: float, y: float) -> tuple[float, float]:
+        """Flow velocity (per unit mean speed) at mask position (x, y), nearest pixel."""
+        h, w = self.vx.shape
+        ix = min(max(int(x + 0.5), 0), w - 1)
+        iy = min(max(int(y + 0.5), 0), h - 1)
+        return float(self.vx[iy, ix]), float(self.vy[iy, ix])
+
+
+def _solve_potential(mask: np.ndarray, inlet: np.ndarray, outlet: np.ndarray) -> np.ndarray:
+    """Solve Laplace(phi) = 0 on free pixels, phi=1 at inlet, 0 at outlet, Neumann walls."""
+    h, w = mask.shape
+    index = -np.ones((h, w), dtype=np.int64)
+    free = np.argwhere(mask)
+    index[mask] = np.arange(len(free))
+    n = len(free)
+    rows, cols = [], []
+    for dy, dx in ((0, 1), (1, 0)):
+        a = index[: h - dy, : w - dx]
+        b = index[dy:, dx:]
+        ok = (a >= 0) & (b >= 0)
+        rows.append(a[ok])
+        cols.append(b[ok])
+    r = np.concatenate(rows)
+    c = np.concatenate(cols)
+    adj = coo_matrix((np.ones(len(r)), (r, c)), shape=(n, n))
+    adj = (adj + adj.T).tocsr()
+    degree = np.asarray(adj.sum(axis=1)).ravel()
+    fixed = np.zeros(n, dtype=bool)
+    value = np.zeros(n)
+    fixed[index[inlet]] = True
+    value[index[inlet]] = 1.0
+    fixed[index[outlet]] = True
+    unknown = ~fixed
+    lap = (coo_matrix((degree, (np.arange(n), np.arange(n))), shape=(n, n)) - adj).tocsr()
+    a_uu = lap[unknown][:, unknown]
+    rhs = -lap[unknown][:, fixed] @ value[fixed]
+    sol = value.copy()
+    if unknown.any():
+        # Pixels cut off from both ports get a singular row; a tiny shift keeps it solvable.
+        a_uu = a_uu + coo_matrix((np.full(int(unknown.sum()), 1e-9),
+                                  (np.arange(int(unknown.sum())),) * 2)).tocsr()
+        sol[unknown] = spsolve(a_uu.tocsc(), rhs)
+    phi = np.zeros((h, w))
+    phi[mask] = sol
+    # Outside the channel, continue the potential smoothly for the gradient at walls.
+    _, (iy, ix) = ndi.distance_transform_edt(~mask, return_indices=True)
+    return phi[iy, ix]
+
+
+@dataclass
+class SwarmState:
+    """State of the swarm: position (mask px), radius (um), time, contact flags."""
+
+    x: float
+    y: float
+    radius_um: float
+    t: float = 0.0
+    on_wall: bool = False
+    collided: bool = False
+    wall_normal: tuple = (0.0, 0.0)
+    pending: list = field(default_factory=list)  # commands waiting out the latency
+
+
+class SwarmPhysics:
+    """Steps the swarm one camera frame at a time over a :class:`Layout`.
+
+    ``drive`` is an array (n_pzt, 2) of (frequency Hz, Vpp) per PZT; Vpp 0 is off.
+    """
+
+    def __init__(self, layout: Layout, cfg: PhysicsConfig | None = None,
+                 flow: FlowField | None = None) -> None:
+        self.layout = layout
+        self.cfg = cfg or PhysicsConfig()
+        self.flow = flow
+        self.set_config(self.cfg)
+        self._noise = np.zeros((0, 2))
+        self._noise_i = 0
+
+    def set_config(self, cfg: PhysicsConfig) -> None:
+        """Use new parameters (e.g. a domain-randomised sample) from the next step on."""
+        self.cfg = cfg
+        self.gain_px = np.asarray(cfg.gain_um_s, dtype=np.float64) / self.layout.um_per_px
+        if self.gain_px.shape != (cfg.n_pzt, 2):
+            raise ValueError(f"gain_um_s has shape {self.gain_px.shape}, expected "
+                             f"({cfg.n_pzt}, 2)")
+        self.bias_px = np.asarray(cfg.bias_um_s, dtype=np.float64) / self.layout.um_per_px
+        self.dt = 1.0 / cfg.fps
+        self._response_cache: dict[float, float] = {}
+        self._noise = np.zeros((0, 2))
+        self._noise_i = 0
+
+    def reset(self, x: float, y: float, rng: np.random.Generator) -> SwarmState:
+        """A swarm at (x, y) mask px with the configured radius."""
+        self.rng = rng
+        self._noise = np.zeros((0, 2))
+        self._noise_i = 0
+        return SwarmState(float(x), float(y), float(self.cfg.radius_um))
+
+    def response(self, freq_hz: float) -> float:
+        """Cached :func:`resonance_response` at one frequency."""
+        key = round(float(freq_hz), -3)
+        r = self._response_cache.get(key)
+        if r is None:
+            r = float(resonance_response(key, self.cfg))
+            self._response_cache[key] = r
+        return r
+
+    def drive_velocity_px(self, drive: np.ndarray, radius_um: float) -> tuple[float, float]:
+        """Drift velocity (px/s) from a drive (n_pzt, 2) of (freq, Vpp), before walls."""
+        cfg = self.cfg
+        vx = vy = 0.0
+        any_on = False
+        for i in np.flatnonzero(drive[:, 1] > 0):
+            f, vpp = float(drive[i, 0]), float(drive[i, 1])
+            k = (vpp / cfg.vpp_ref) ** 2 * self.response(f)
+            vx += k * self.gain_px[i, 0]
+            vy += k * self.gain_px[i, 1]
+            any_on = True
+        if any_on:
+            vx += self.bias_px[0]
+            vy += self.bias_px[1]
+        size = radius_um / cfg.radius_ref_um
+        return vx * size, vy * size
+
+    def _noise_sample(self) -> tuple[float, float]:
+        if self._noise_i >= len(self._noise):
+            cfg = self.cfg
+            block = self.rng.standard_t(cfg.noise_dof, size=(1024, 2)) * cfg.noise_um
+            norm = np.hypot(block[:, 0], block[:, 1])
+            over = norm > cfg.noise_clip_um
+            block[over] *= (cfg.noise_clip_um / norm[over])[:, None]
+            self._noise = block / self.layout.um_per_px
+            self._noise_i = 0
+        n = self._noise[self._noise_i]
+        self._noise_i += 1
+        return float(n[0]), float(n[1])
+
+    def _clearance(self, x: float, y: float) -> float:
+        grid = self.layout.clearance
+        h, w = grid.shape
+        x = min(max(x, 0.0), w - 1.0)
+        y = min(max(y, 0.0), h - 1.0)
+        x0, y0 = min(int(x), w - 2), min(int(y), h - 2)
+        fx, fy = x - x0, y - y0
+        top = grid[y0, x0] * (1 - fx) + grid[y0, x0 + 1] * fx
+        bottom = grid[y0 + 1, x0] * (1 - fx) + grid[y0 + 1, x0 + 1] * fx
+        return float(top * (1 - fy) + bottom * fy)
+
+    def _normal(self, x: float, y: float) -> tuple[float, float]:
+        """Unit vector pointing away from the nearest wall (clearance gradient)."""
+        gx = self._clearance(x + 1, y) - self._clearance(x - 1, y)
+        gy = self._clearance(x, y + 1) - self._clearance(x, y - 1)
+        n = math.hypot(gx, gy)
+        return (gx / n, gy / n) if n > 1e-9 else (0.0, 0.0)
+
+    def step(self, state: SwarmState, drive: np.ndarray) -> SwarmState:
+        """Advance one frame in place and return the state.
+
+        ``state.collided`` is set when the move was blocked (Algorithm 2's collision);
+        ``state.on_wall`` when the swarm ends the frame in contact with a wall.
+        """
+        cfg = self.cfg
+        if cfg.latency_frames:
+            state.pending.append(np.array(drive, dtype=np.float64))
+            drive = state.pending.pop(0) if len(state.pending) > cfg.latency_frames else None
+        radius_px = state.radius_um / self.layout.um_per_px
+        if drive is not None:
+            vx, vy = self.drive_velocity_px(drive, state.radius_um)
+        else:
+            vx = vy = 0.0
+        if self.flow is not None and cfg.flow_speed_um_s:
+            speed = cfg.flow_speed_um_s * (1 + cfg.flow_pulse_amplitude *
+                                           math.sin(2 * math.pi * cfg.flow_pulse_hz * state.t))
+            fx, fy = self.flow.at(state.x, state.y)
+            scale = cfg.flow_coupling * speed / self.layout.um_per_px
+            vx += fx * scale
+            vy += fy * scale
+        clear = self._clearance(state.x, state.y)
+        gap = (clear - radius_px) / max(radius_px, 1e-9)
+        nx, ny = self._normal(state.x, state.y)
+        if cfg.wall_mobility and (nx or ny):
+            vn = vx * nx + vy * ny
+            tx, ty = vx - vn * nx, vy - vn * ny
+            par = faxen_parallel(gap)
+            nor = brenner_normal(gap) if vn < 0 else par  # leaving the wall is not hindered
+            vx, vy = tx * par + vn * nor * nx, ty * par + vn * nor * ny
+        ex, ey = self._noise_sample()
+        dx, dy = vx * self.dt + ex, vy * self.dt + ey
+        state.collided = False
+        if not self._try(state, dx, dy, radius_px) and not self._try(state, dx / 2, dy / 2,
+                                                                       radius_px):
+            # Blocked: slide along the wall with the tangential part of the move.
+            state.collided = True
+            mx, my = self._normal(state.x + dx, state.y + dy)
+            if not (mx or my):
+                mx, my = nx, ny
+            dn = dx * mx + dy * my
+            if dn < 0:
+                dx, dy = dx - dn * mx, dy - dn * my
+            if not self._try(state, dx, dy, radius_px):
+                self._try(state, dx / 2, dy / 2, radius_px)
+            state.radius_um = max(state.radius_um * cfg.shrink_on_collision, 0.0)
+        elif cfg.aggregation_rate:
+            state.radius_um = min(state.radius_um * (1 + cfg.aggregation_rate * self.dt),
+                                  cfg.radius_max_um)
+        radius_px = state.radius_um / self.layout.um_per_px
+        state.on_wall = self._clearance(state.x, state.y) - radius_px < \
+            cfg.contact_um / self.layout.um_per_px
+        state.wall_normal = self._normal(state.x, state.y) if state.on_wall else (0.0, 0.0)
+        state.t += self.dt
+        return state
+
+    def _try(self, state: SwarmState, dx: float, dy: float, radius_px: float) -> bool:
+        # Check points along the move no farther apart than half a radius, so that a long
+        # jump cannot tunnel through a thin wall.
+        n = max(1, math.ceil(math.hypot(dx, dy) / max(0.5 * radius_px, 0.5)))
+        for k in range(n, 0, -1):
+            if self._clearance(state.x + dx * k / n, state.y + dy * k / n) < radius_px:
+                return False
+        state.x, state.y = state.x + dx, state.y + dy
+        return True
