@@ -131,7 +131,7 @@ class MicroRobotEnv(gym.Env):
         self.terminate_on_collision = terminate_on_collision
         self.render_mode = render_mode
         h, w = self.layout.shape
-        self._size = np.array([w, h], dtype=np.float32)
+        self._size = np.array([w, h], dtype=np.float64)
         self._diag = math.hypot(w, h)
         n = self.physics_cfg.n_pzt
         self.observation_space = spaces.Dict({
@@ -224,6 +224,7 @@ class MicroRobotEnv(gym.Env):
         target = self._sample_target(start, rng) if target is None else np.asarray(target,
                                                                                   np.float64)
         self.target = target
+        self._target_xy = np.clip(target / self._size, 0, 1).astype(np.float32)
         self.state = self.physics.reset(start[0], start[1], rng)
         # The geodesic field is computed for the episode's initial swarm radius (cached
         # per target), not re-solved as the swarm shrinks.
@@ -320,11 +321,13 @@ class MicroRobotEnv(gym.Env):
 
     def _obs(self) -> dict[str, np.ndarray]:
         s = self.state
-        pos = np.array([s.x, s.y], dtype=np.float64)
-        self.view.render(pos, self.radius_px, self.target, self.target_radius_px, out=self._image)
-        return {"image": self._image.copy(),
-                "agent_xy": np.clip(pos / self._size, 0, 1).astype(np.float32),
-                "target_xy": np.clip(self.target / self._size, 0, 1).astype(np.float32)}
+        w, h = self._size
+        self.view.render((s.x, s.y), self.radius_px, self.target, self.target_radius_px,
+                         out=self._image)
+        agent = np.array([min(max(s.x / w, 0.0), 1.0), min(max(s.y / h, 0.0), 1.0)],
+                         dtype=np.float32)
+        return {"image": self._image.copy(), "agent_xy": agent,
+                "target_xy": self._target_xy.copy()}
 
     def _info(self, reached: bool) -> dict[str, Any]:
         return {"is_success": bool(reached), "distance": self._dist, "steps": self.steps}

@@ -335,6 +335,7 @@ class SwarmPhysics:
         self.layout = layout
         self.cfg = cfg or PhysicsConfig()
         self.flow = flow
+        self._prepare_grids()
         self.set_config(self.cfg)
         self._noise = np.zeros((0, 2))
         self._noise_i = 0
@@ -349,6 +350,7 @@ class SwarmPhysics:
         self.bias_px = np.asarray(cfg.bias_um_s, dtype=np.float64) / self.layout.um_per_px
         self.dt = 1.0 / cfg.fps
         self._response_cache: dict[float, float] = {}
+        self._velocity_cache: dict[bytes, tuple[float, float]] = {}
         self._noise = np.zeros((0, 2))
         self._noise_i = 0
 
@@ -370,20 +372,19 @@ class SwarmPhysics:
 
     def drive_velocity_px(self, drive: np.ndarray, radius_um: float) -> tuple[float, float]:
         """Drift velocity (px/s) from a drive (n_pzt, 2) of (freq, Vpp), before walls."""
-        cfg = self.cfg
-        vx = vy = 0.0
-        any_on = False
-        for i in np.flatnonzero(drive[:, 1] > 0):
-            f, vpp = float(drive[i, 0]), float(drive[i, 1])
-            k = (vpp / cfg.vpp_ref) ** 2 * self.response(f)
-            vx += k * self.gain_px[i, 0]
-            vy += k * self.gain_px[i, 1]
-            any_on = True
-        if any_on:
-            vx += self.bias_px[0]
-            vy += self.bias_px[1]
-        size = radius_um / cfg.radius_ref_um
-        return vx * size, vy * size
+        key = drive.tobytes()
+        base = self._velocity_cache.get(key)
+        if base is None:
+            cfg = self.cfg
+            on = np.flatnonzero(drive[:, 1] > 0)
+            k = np.array([(drive[i, 1] / cfg.vpp_ref) ** 2 * self.response(drive[i, 0])
+                          for i in on])
+            v = (k[:, None] * self.gain_px[on]).sum(0) + self.bias_px if len(on) else np.zeros(2)
+            base = (float(v[0]), float(v[1]))
+            if len(self._velocity_cache) < 4096:
+                self._velocity_cache[key] = base
+        size = radius_um / self.cfg.radius_ref_um
+        return base[0] * size, base[1] * size
 
     def _noise_sample(self) -> tuple[float, float]:
         if self._noise_i >= len(self._noise):
@@ -399,22 +400,36 @@ class SwarmPhysics:
         return float(n[0]), float(n[1])
 
     def _clearance(self, x: float, y: float) -> float:
-        grid = self.layout.clearance
-        h, w = grid.shape
-        x = min(max(x, 0.0), w - 1.0)
-        y = min(max(y, 0.0), h - 1.0)
-        x0, y0 = min(int(x), w - 2), min(int(y), h - 2)
+        """Bilinear clearance (px) at (x, y); plain Python lists: this is the hot path."""
+        rows = self._rows
+        x = min(max(x, 0.0), self._w1)
+        y = min(max(y, 0.0), self._h1)
+        x0, y0 = min(int(x), self._w2), min(int(y), self._h2)
         fx, fy = x - x0, y - y0
-        top = grid[y0, x0] * (1 - fx) + grid[y0, x0 + 1] * fx
-        bottom = grid[y0 + 1, x0] * (1 - fx) + grid[y0 + 1, x0 + 1] * fx
-        return float(top * (1 - fy) + bottom * fy)
+        r0, r1 = rows[y0], rows[y0 + 1]
+        top = r0[x0] + (r0[x0 + 1] - r0[x0]) * fx
+        bottom = r1[x0] + (r1[x0 + 1] - r1[x0]) * fx
+        return top + (bottom - top) * fy
 
     def _normal(self, x: float, y: float) -> tuple[float, float]:
         """Unit vector pointing away from the nearest wall (clearance gradient)."""
-        gx = self._clearance(x + 1, y) - self._clearance(x - 1, y)
-        gy = self._clearance(x, y + 1) - self._clearance(x, y - 1)
-        n = math.hypot(gx, gy)
-        return (gx / n, gy / n) if n > 1e-9 else (0.0, 0.0)
+        ix = min(max(int(x + 0.5), 0), self._w1i)
+        iy = min(max(int(y + 0.5), 0), self._h1i)
+        return self._nx[iy][ix], self._ny[iy][ix]
+
+    def _prepare_grids(self) -> None:
+        clear = self.layout.clearance.astype(np.float64)
+        if min(clear.shape) < 2:
+            raise LayoutError(f"layout '{self.layout.name}' is smaller than 2x2 px")
+        self._rows = clear.tolist()
+        h, w = clear.shape
+        self._w1, self._h1, self._w2, self._h2 = w - 1.0, h - 1.0, w - 2, h - 2
+        self._w1i, self._h1i = w - 1, h - 1
+        gy, gx = np.gradient(clear)
+        norm = np.hypot(gx, gy)
+        ok = norm > 1e-9
+        self._nx = np.where(ok, gx / np.where(ok, norm, 1), 0.0).tolist()
+        self._ny = np.where(ok, gy / np.where(ok, norm, 1), 0.0).tolist()
 
     def step(self, state: SwarmState, drive: np.ndarray) -> SwarmState:
         """Advance one frame in place and return the state.

@@ -87,15 +87,18 @@ class ProcessedView:
         """
         img = out if out is not None else np.empty_like(self.background)
         np.copyto(img, self.background)
-        t = self.transform
         if target_xy is not None:
-            _disk(img, t.apply(target_xy), max(target_radius_px * t.scale, 1.0), TARGET_RGB)
+            self._disk(img, target_xy, target_radius_px, TARGET_RGB)
         if robot_xy is not None:
-            _disk(img, t.apply(robot_xy), max(robot_radius_px * t.scale, 1.0), ROBOT_RGB)
+            self._disk(img, robot_xy, robot_radius_px, ROBOT_RGB)
         return img
 
-
-def _disk(img: np.ndarray, centre: np.ndarray, radius: float, rgb: tuple[int, int, int]) -> None:
-    k = 1 << _SHIFT
-    cv2.circle(img, (int(round(centre[0] * k - k / 2)), int(round(centre[1] * k - k / 2))),
-               int(round(radius * k)), rgb, thickness=-1, lineType=cv2.LINE_8, shift=_SHIFT)
+    def _disk(self, img: np.ndarray, xy, radius_px: float, rgb: tuple[int, int, int]) -> None:
+        # Plain-float arithmetic (this runs every env step); cv2 draws at pixel centres,
+        # half a pixel before the continuous view coordinate.
+        t, k = self.transform, 1 << _SHIFT
+        vx = (float(xy[0]) + 0.5) * t.scale + t.offset_x - 0.5
+        vy = (float(xy[1]) + 0.5) * t.scale + t.offset_y - 0.5
+        r = max(radius_px * t.scale, 1.0)
+        cv2.circle(img, (int(round(vx * k)), int(round(vy * k))), int(round(r * k)), rgb,
+                   thickness=-1, lineType=cv2.LINE_8, shift=_SHIFT)

@@ -1,0 +1,87 @@
+"""Shared benchmark plumbing: arguments, machine description, result JSON.
+
+Convention (DESIGN.md): ``python benchmarks/NAME.py [--quick] [--out FILE]``; ``--quick``
+is a smoke run within a minute whose figures are not quoted; a full run writes
+``benchmarks/results/NAME.json`` with a top-level ``headline``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+PACKAGES = ("microdreamer", "numpy", "scipy", "torch", "gymnasium", "opencv-contrib-python-headless",
+            "stable-baselines3", "sheeprl")
+
+
+def parser(name: str, description: str) -> argparse.ArgumentParser:
+    """An argument parser with the convention's ``--quick`` and ``--out``."""
+    p = argparse.ArgumentParser(prog=f"benchmarks/{name}.py", description=description)
+    p.add_argument("--quick", action="store_true", help="smoke run (< 1 min), not quoted")
+    p.add_argument("--out", type=Path, default=None,
+                   help=f"result JSON (default benchmarks/results/{name}.json; "
+                        f"{name}_quick.json with --quick)")
+    return p
+
+
+def machine() -> dict:
+    """CPU model, core count, torch threads, GPU (if any), Python and platform."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    info = {"cpu": cpu, "cores": os.cpu_count(), "python": sys.version.split()[0],
+            "platform": platform.platform()}
+    try:
+        import torch
+
+        info["torch_threads"] = torch.get_num_threads()
+        info["gpu"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    except ImportError:
+        info["gpu"] = None
+    return info
+
+
+def versions() -> dict:
+    """Installed versions of the packages that matter to the figures."""
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+def out_path(name: str, args: argparse.Namespace) -> Path:
+    """Where the result JSON goes for these arguments."""
+    if args.out is not None:
+        return Path(args.out)
+    return RESULTS / (f"{name}_quick.json" if args.quick else f"{name}.json")
+
+
+def write_result(name: str, args: argparse.Namespace, headline: dict, detail: dict,
+                 started: float) -> Path:
+    """Write the result JSON (headline, detail, command, machine, versions); return its path."""
+    path = out_path(name, args)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    record = {"benchmark": name, "headline": headline, "quick": bool(args.quick),
+              "command": " ".join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]]),
+              "wall_s": round(time.time() - started, 1), "machine": machine(),
+              "versions": versions(), "detail": detail,
+              "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+    path.write_text(json.dumps(record, indent=2, default=float))
+    print(f"headline: {json.dumps(headline)}")
+    print(f"wrote {path}")
+    return path
