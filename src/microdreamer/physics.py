@@ -22,6 +22,10 @@ Model (sources in ``PHYSICS.md`` of the project notes):
 * Random motion: heavy-tailed (Student-t) displacements per frame, fitted to the logs
   (acoustic streaming and bubble dynamics dominate; Brownian motion of a 15 um cluster is
   ~0.03 um per frame and negligible).
+* Bursts: on the bench most of the drift arrives in single-frame jumps (stick-slip on the
+  walls, bubble pulsation), not steadily. The acoustic push of each frame is multiplied by
+  a random factor ``J ~ Gamma(k, 1/k)`` (mean 1; ``burst_shape`` k < 1 is bursty, 0
+  disables it), so the mean drift is unchanged while its distribution is heavy-tailed.
 * Latency: the bench responds to a command after ``latency_frames`` frames (camera,
   processing and switching delays), fitted to the logs.
 * Walls, as in the paper's Algorithm 2: try the move; if it enters a wall retry at half
@@ -52,8 +56,14 @@ BENCH_DIRECTIONS = np.array([[0, 1], [1, 0], [-1, 0], [0, -1],
                              [_S, _S], [-_S, _S], [_S, -_S], [-_S, -_S]], dtype=np.float64)
 BENCH_DIRECTIONS_4 = BENCH_DIRECTIONS[:4]
 
-# Fitted by benchmarks/calibration.py to the lab's two bench runs (vascular chip, 1 um/px,
-# 33 fps): drift velocity per PZT (um/s) at the reference drive, and the common bias.
+# Scale of the lab's bench camera. Not logged; inferred from the tracked swarm: its blob
+# area (median ~130 px) is a disk of radius ~6.5 px, and the swarms are ~15 um in radius
+# (PHYSICS.md), so ~2 um per px; the vascular channels are then ~95 um wide.
+BENCH_UM_PER_PX = 2.0
+
+# Fitted by benchmarks/calibration.py to the lab's two bench runs (vascular chip at
+# BENCH_UM_PER_PX, 33 fps): drift velocity per PZT (um/s) at the reference drive, and
+# the common bias.
 BENCH_GAIN_UM_S = np.array([[26.4, 108.1], [87.7, -8.0], [-61.7, -1.6], [7.6, -41.0],
                             [68.3, 39.6], [-73.5, 76.6], [51.4, -53.3], [-124.0, -111.7]])
 BENCH_BIAS_UM_S = np.array([-7.0, 10.6])
@@ -61,7 +71,7 @@ BENCH_BIAS_UM_S = np.array([-7.0, 10.6])
 
 @dataclass
 class PhysicsConfig:
-    """Physical parameters; defaults are calibrated to the lab's bench (1 um per bench px).
+    """Physical parameters; defaults are calibrated to the lab's bench (BENCH_UM_PER_PX).
 
     Every field is a plain number or tuple so that the config serialises to YAML.
     """
@@ -88,6 +98,7 @@ class PhysicsConfig:
     noise_um: float = 0.55            # scale of the per-frame Student-t random displacement
     noise_dof: float = 1.6            # degrees of freedom (heavy tail)
     noise_clip_um: float = 60.0       # no single frame jumps farther than this
+    burst_shape: float = 0.0          # Gamma shape k of the per-frame push factor (0: steady)
     latency_frames: int = 3
     wall_mobility: bool = True
     contact_um: float = 1.0           # gap below which the swarm is on the wall
@@ -386,18 +397,21 @@ class SwarmPhysics:
         size = radius_um / self.cfg.radius_ref_um
         return base[0] * size, base[1] * size
 
-    def _noise_sample(self) -> tuple[float, float]:
+    def _noise_sample(self) -> tuple[float, float, float]:
+        """Random displacement (px) and burst factor of one frame, drawn in blocks."""
         if self._noise_i >= len(self._noise):
             cfg = self.cfg
             block = self.rng.standard_t(cfg.noise_dof, size=(1024, 2)) * cfg.noise_um
             norm = np.hypot(block[:, 0], block[:, 1])
             over = norm > cfg.noise_clip_um
             block[over] *= (cfg.noise_clip_um / norm[over])[:, None]
-            self._noise = block / self.layout.um_per_px
+            burst = (self.rng.gamma(cfg.burst_shape, 1.0 / cfg.burst_shape, size=1024)
+                     if cfg.burst_shape > 0 else np.ones(1024))
+            self._noise = np.column_stack([block / self.layout.um_per_px, burst]).tolist()
             self._noise_i = 0
         n = self._noise[self._noise_i]
         self._noise_i += 1
-        return float(n[0]), float(n[1])
+        return n[0], n[1], n[2]
 
     def _clearance(self, x: float, y: float) -> float:
         """Bilinear clearance (px) at (x, y); plain Python lists: this is the hot path."""
@@ -441,9 +455,13 @@ class SwarmPhysics:
         if cfg.latency_frames:
             state.pending.append(np.array(drive, dtype=np.float64))
             drive = state.pending.pop(0) if len(state.pending) > cfg.latency_frames else None
-        radius_px = state.radius_um / self.layout.um_per_px
+        # Wall checks use at least half a pixel: a swarm shrunk to nothing must not
+        # slip through walls (the env ends the episode below radius_min_um anyway).
+        radius_px = max(state.radius_um / self.layout.um_per_px, 0.5)
+        ex, ey, burst = self._noise_sample()
         if drive is not None:
             vx, vy = self.drive_velocity_px(drive, state.radius_um)
+            vx, vy = vx * burst, vy * burst
         else:
             vx = vy = 0.0
         if self.flow is not None and cfg.flow_speed_um_s:
@@ -462,7 +480,6 @@ class SwarmPhysics:
             par = faxen_parallel(gap)
             nor = brenner_normal(gap) if vn < 0 else par  # leaving the wall is not hindered
             vx, vy = tx * par + vn * nor * nx, ty * par + vn * nor * ny
-        ex, ey = self._noise_sample()
         dx, dy = vx * self.dt + ex, vy * self.dt + ey
         state.collided = False
         if not self._try(state, dx, dy, radius_px) and not self._try(state, dx / 2, dy / 2,
@@ -481,7 +498,7 @@ class SwarmPhysics:
         elif cfg.aggregation_rate:
             state.radius_um = min(state.radius_um * (1 + cfg.aggregation_rate * self.dt),
                                   cfg.radius_max_um)
-        radius_px = state.radius_um / self.layout.um_per_px
+        radius_px = max(state.radius_um / self.layout.um_per_px, 0.5)
         state.on_wall = self._clearance(state.x, state.y) - radius_px < \
             cfg.contact_um / self.layout.um_per_px
         state.wall_normal = self._normal(state.x, state.y) if state.on_wall else (0.0, 0.0)
