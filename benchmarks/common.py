@@ -17,8 +17,8 @@ from importlib import metadata
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
-PACKAGES = ("microdreamer", "numpy", "scipy", "torch", "gymnasium", "opencv-contrib-python-headless",
-            "stable-baselines3", "sheeprl")
+PACKAGES = ("microdreamer", "numpy", "scipy", "torch", "gymnasium",
+            "opencv-contrib-python-headless", "stable-baselines3", "sheeprl")
 
 
 def parser(name: str, description: str) -> argparse.ArgumentParser:

@@ -1,0 +1,469 @@
+"""Segmentation of a chip image into channel (free space) and walls.
+
+Two backends return the same :class:`Segmentation`:
+
+* ``classical`` (works out of the box): the chip's walls show either as thin dark
+  outlines on a bright field (PDMS chips in bright field, like the lab's racetrack photo)
+  or as filled dark areas. Thresholding alone cannot tell channel from wall in the first
+  case (both are bright), so the classical backend finds *barriers* instead:
+
+  1. flatten uneven illumination (a quadratic surface fitted to the bright pixels);
+  2. barriers = thin dark structures (black-hat above a noise-relative threshold) plus
+     large dark areas (Otsu on the flattened image, kept only where they are thick);
+  3. remove an eyepiece crosshair (dark rows/columns spanning the whole image) and
+     bridge the outlines it crossed;
+  4. enclosed regions = 4-connected components of the non-barrier pixels;
+  5. choose which regions are channel: those containing the point prompts, or, with no
+     prompt, **the largest enclosed region**: one that meets the image border along
+     less than ``port_frac`` (10%) of the border's length (the outside of a chip meets
+     the border widely, a channel at most through its narrow inlets); if no region is
+     enclosed, the largest one;
+  6. barrier pixels go to their nearest region (an outline is split half-way between
+     the channel and the wall beside it; at most ``max_extend_px`` into a thick wall),
+     debris inside the channel is filled (holes that hold no other region), and a
+     morphological closing cleans the result.
+
+* ``sam``: Segment Anything (``pip install 'microdreamer[sam]'`` and a checkpoint
+  file) with point prompts; without prompts the deepest point of the classical
+  segmentation is used. The mask is cleaned by the same closing and hole filling.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy import ndimage as ndi
+
+from microdreamer.layouts import Layout
+
+
+class SegmentationError(ValueError):
+    """An image, prompt or SAM checkpoint that cannot be segmented, with the fix."""
+
+
+@dataclass
+class Segmentation:
+    """Result of segmenting a chip image.
+
+    Attributes:
+        mask: bool (H, W) at the image's size, True in free channel space.
+        backend: ``"classical"`` or ``"sam"``.
+        points: the point prompts used, (N, 2) x, y in image px.
+        barrier: bool (H, W) pixels found as outline/wall (classical backend).
+        labels: int (H, W) enclosed-region labels (classical backend; 0 = barrier).
+        selected: labels chosen as channel.
+    """
+
+    mask: np.ndarray
+    backend: str
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+    barrier: np.ndarray | None = None
+    labels: np.ndarray | None = None
+    selected: tuple[int, ...] = ()
+
+    def to_layout(self, um_per_px: float = 1.0, name: str = "segmented",
+                  n_points: int = 64, seed: int = 0) -> Layout:
+        """The segmented chip as a :class:`Layout` at the image's resolution.
+
+        Starts and targets are ``n_points`` points spread over the largest free region
+        (kept away from walls by a quarter of the region's maximal clearance).
+        """
+        if not self.mask.any():
+            raise SegmentationError("segmentation found no free channel: give a --point "
+                                    "inside the channel or check the photo")
+        labels, n = ndi.label(self.mask)
+        sizes = np.bincount(labels.ravel(), minlength=n + 1)
+        sizes[0] = 0
+        region = labels == int(sizes.argmax())
+        clear = ndi.distance_transform_edt(region)
+        ok = clear >= 0.25 * clear.max()
+        ys, xs = np.nonzero(ok)
+        rng = np.random.default_rng(seed)
+        pick = rng.choice(len(xs), size=min(n_points, len(xs)), replace=False)
+        pts = np.stack([xs[pick], ys[pick]], axis=1).astype(np.float32)
+        return Layout(self.mask, um_per_px, starts=pts, targets=pts, name=name)
+
+
+# ====================================================================== helpers
+
+
+def to_gray(image: np.ndarray, what: str = "image") -> np.ndarray:
+    """A 2-D uint8 grey copy of an image (grey, BGR, BGRA, bool or float in [0, 1])."""
+    if image is None:
+        raise SegmentationError(f"{what} is None (unreadable file?)")
+    img = np.asarray(image)
+    if img.size == 0 or img.ndim not in (2, 3):
+        raise SegmentationError(f"{what} must be an (H, W) or (H, W, 3) image, got shape "
+                                f"{img.shape}")
+    if img.ndim == 3:
+        if img.shape[2] == 1:
+            img = img[..., 0]
+        elif img.shape[2] in (3, 4):
+            img = cv2.cvtColor(np.ascontiguousarray(img[..., :3]).astype(np.uint8)
+                               if img.dtype != np.uint8 else np.ascontiguousarray(img[..., :3]),
+                               cv2.COLOR_BGR2GRAY)
+        else:
+            raise SegmentationError(f"{what} has {img.shape[2]} channels; use grey or BGR")
+    if img.dtype == bool:
+        img = img.astype(np.uint8) * 255
+    elif img.dtype != np.uint8:
+        f = img.astype(np.float64)
+        if f.max() <= 1.0:
+            f = f * 255.0
+        img = np.clip(f, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(img)
+
+
+def _ellipse(d: int) -> np.ndarray:
+    d = max(1, int(d) | 1)
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d))
+
+
+def illumination(gray: np.ndarray, iterations: int = 2) -> np.ndarray:
+    """Smooth illumination (float32 (H, W)): quadratic surface fitted to bright pixels."""
+    h, w = gray.shape
+    step = max(1, min(h, w) // 128)
+    sub = gray[::step, ::step].astype(np.float64)
+    ys, xs = np.mgrid[0:h:step, 0:w:step].astype(np.float64)
+    xs, ys = xs / w - 0.5, ys / h - 0.5
+    basis = np.stack([np.ones_like(xs), xs, ys, xs * xs, xs * ys, ys * ys], axis=-1)
+    # Start from the bright end: the field may cover less than half the image (filled
+    # walls around a narrow channel).
+    fit = np.full_like(sub, np.percentile(sub, 95))
+    for _ in range(iterations):
+        norm = sub / np.maximum(fit, 1.0)
+        thr, _ = cv2.threshold(np.clip(norm * 128, 0, 255).astype(np.uint8), 0, 255,
+                               cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+        bright = norm * 128 > max(thr, 0.8 * 128)
+        if bright.sum() < 12:
+            break
+        coef, *_ = np.linalg.lstsq(basis[bright], sub[bright], rcond=None)
+        # Clamp to the range seen on the bright pixels: a quadratic fitted to a narrow
+        # channel band must not extrapolate wildly over the walls around it.
+        lo, hi = (float(v) for v in np.percentile(sub[bright], [1, 99.5]))
+        lo, hi = 0.7 * lo, 1.1 * hi  # loose: keep real vignetting, stop runaway fits
+        fit = np.clip(basis @ coef, lo, hi)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    xx, yy = xx / w - 0.5, yy / h - 0.5
+    if fit.shape == sub.shape and np.allclose(fit, fit.flat[0]):
+        return np.full((h, w), max(float(fit.flat[0]), 1.0), np.float32)
+    full = (coef[0] + coef[1] * xx + coef[2] * yy + coef[3] * xx * xx + coef[4] * xx * yy
+            + coef[5] * yy * yy)
+    return np.clip(full, max(lo, 1.0), max(hi, 1.0)).astype(np.float32)
+
+
+def noise_sigma(gray: np.ndarray) -> float:
+    """Robust estimate of the pixel noise (grey levels): MAD of a high-pass image."""
+    g = gray.astype(np.float32)
+    d = g - cv2.GaussianBlur(g, (0, 0), 1.5)
+    return float(1.4826 * np.median(np.abs(d - np.median(d)))) + 1e-3
+
+
+def _remove_crosshair(lines: np.ndarray, frac: float = 0.75, max_px: int = 7) -> np.ndarray:
+    """Erase an eyepiece crosshair overlay: a thin dark row AND a thin dark column that
+    both cover ``frac`` of the image and run out to both image edges. A real wall
+    rarely does both.
+
+    The outlines it crossed are bridged by copying the line state from just outside
+    the erased band when both sides agree.
+    """
+    bands = []
+    for axis in (0, 1):
+        a = lines if axis == 0 else lines.T  # rows of ``a``: image rows, then columns
+        cover = a.mean(axis=1)
+        m = max(2, a.shape[1] // 30)
+        # It runs to both image edges (walls inside the field of view do not).
+        ends = np.minimum(a[:, :m].mean(axis=1), a[:, -m:].mean(axis=1))
+        band = (cover > frac) & (ends > 0.5)
+        if not band.any():
+            return lines
+        # Include the soft shoulders of the crosshair line.
+        band |= ndi.binary_dilation(band, iterations=2) & (cover > 0.3)
+        runs = [r for r in _runs(band) if r[1] - r[0] <= max_px]
+        if not runs:
+            return lines
+        bands.append(runs)
+    out = lines.copy()
+    for axis, runs in enumerate(bands):
+        a = out if axis == 0 else out.T
+        for lo, hi in runs:
+            if lo > 0 and hi < a.shape[0]:
+                a[lo:hi] = (a[lo - 1] & a[hi])[None, :]
+            else:
+                a[lo:hi] = False
+    return out
+
+
+def _hysteresis(weak: np.ndarray, strong: np.ndarray) -> np.ndarray:
+    n, lab = cv2.connectedComponents(weak.astype(np.uint8), connectivity=8)
+    keep = np.zeros(n, bool)
+    keep[np.unique(lab[strong & weak])] = True
+    keep[0] = False
+    return keep[lab]
+
+
+def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
+    idx = np.flatnonzero(np.diff(np.concatenate([[0], flags.astype(np.int8), [0]])))
+    return [(int(idx[i]), int(idx[i + 1])) for i in range(0, len(idx), 2)]
+
+
+# ====================================================================== classical
+
+
+def find_barriers(gray: np.ndarray, line_px: float = 4.0, k_sigma: float = 6.0,
+                  crosshair: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Bool (H, W) maps of barrier pixels (outlines and walls) and of thick dark walls.
+
+    ``line_px`` is the widest outline expected (px): black-hat with a disk a few times
+    wider picks them; ``k_sigma`` sets the threshold in units of the noise. The second
+    map holds the dark areas too thick to be outlines or debris (filled walls, posts).
+    """
+    g = gray.astype(np.float32)
+    illum = illumination(gray)
+    flat = g / illum * 200.0  # bright field at ~200 whatever the lighting
+    # A light smoothing keeps 2-px outlines but cuts the noise ~3x.
+    smooth = cv2.GaussianBlur(flat, (0, 0), 1.0)
+    k = _ellipse(int(round(3 * line_px)) + 2)
+    bh = cv2.morphologyEx(smooth, cv2.MORPH_CLOSE, k) - smooth
+    # Robust noise-relative threshold from the black-hat's own background statistics
+    # (outlines are a small fraction of the pixels), never below 4% of the field.
+    sub = bh[::2, ::2]
+    med = float(np.median(sub))
+    mad = 1.4826 * float(np.median(np.abs(sub - med)))
+    thr = max(med + k_sigma * mad, 8.0)
+    # Hysteresis: weaker pixels join when connected to strong ones, which keeps faint,
+    # noisy outlines continuous without picking up isolated noise.
+    lines = _hysteresis(bh > 0.5 * thr, bh > thr)
+    # Large dark areas (filled walls): dark on the flattened image and thick.
+    dark = flat < 0.5 * (200.0 + np.percentile(flat, 1))
+    thick = cv2.morphologyEx(dark.astype(np.uint8), cv2.MORPH_OPEN, k) > 0
+    thick_walls = np.zeros_like(thick)
+    if thick.mean() > 0.02:
+        otsu, _ = cv2.threshold(np.clip(flat, 0, 255).astype(np.uint8), 0, 255,
+                                cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+        walls = flat < otsu
+        walls = cv2.morphologyEx(walls.astype(np.uint8), cv2.MORPH_OPEN, _ellipse(3)) > 0
+        lines |= walls
+        thick_walls = cv2.morphologyEx(walls.astype(np.uint8), cv2.MORPH_OPEN, k) > 0
+    if crosshair:
+        lines = _remove_crosshair(lines)
+    # Bridge one-pixel gaps in faint outlines.
+    lines = cv2.morphologyEx(lines.astype(np.uint8), cv2.MORPH_CLOSE, _ellipse(3)) > 0
+    return lines, thick_walls
+
+
+def segment_classical(image: np.ndarray, points: np.ndarray | None = None, *,
+                      line_px: float = 4.0, min_region_frac: float = 2e-4,
+                      port_frac: float = 0.1, max_extend_px: float = 1.5,
+                      closing_px: int = 3, crosshair: bool = True) -> Segmentation:
+    """Segment a chip image with the classical backend (see the module docstring).
+
+    Args:
+        image: grey or BGR image.
+        points: optional (N, 2) x, y image px inside the channel: the regions holding
+            them are channel.
+        line_px: widest outline expected, px.
+        min_region_frac: regions smaller than this fraction of the image are debris.
+        port_frac: a region meeting the image border along less than this fraction of
+            its length counts as enclosed (the no-prompt rule).
+        max_extend_px: how far the channel may grow into a thick wall beside it.
+        closing_px: final morphological closing (the paper's cleaning step); 0 = none.
+        crosshair: remove an eyepiece crosshair overlay.
+    """
+    gray = to_gray(image)
+    h, w = gray.shape
+    if h < 8 or w < 8:
+        raise SegmentationError(f"image is {w}x{h} px: too small to segment (>= 8x8)")
+    if int(gray.max()) - int(gray.min()) < 10:
+        raise SegmentationError("image is blank (no contrast): check exposure and focus")
+    barrier, thick = find_barriers(gray, line_px=line_px, crosshair=crosshair)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((~barrier).astype(np.uint8),
+                                                           connectivity=4)
+    areas = stats[:, cv2.CC_STAT_AREA].copy()
+    areas[0] = 0
+    # Label 0 of connectedComponents is the barrier (its input was 0 there).
+    min_area = max(16, int(min_region_frac * h * w))
+    big = np.nonzero(areas >= min_area)[0]
+    if len(big) == 0:
+        raise SegmentationError("no enclosed region found: the image may be out of focus "
+                                "or all wall; check the photo or use the SAM backend")
+    pts = _points(points, w, h)
+    if len(pts):
+        selected = _regions_at(pts, labels, set(big.tolist()))
+    else:
+        selected = [_rule_region(labels, stats, big, port_frac)]
+    sel = np.isin(labels, selected)
+    other = np.isin(labels, [b for b in big if b not in selected])
+    # Every non-region pixel (outline, debris, tiny region) joins its nearest region.
+    region_label = np.where(sel, 1, np.where(other, 2, 0)).astype(np.uint8)
+    dist, (iy, ix) = ndi.distance_transform_edt(region_label == 0, return_indices=True)
+    nearest = region_label[iy, ix]
+    reach = _reach(other, max_extend_px)
+    # Filled walls are walls: the channel stops at their edge (Otsu's midpoint).
+    mask = sel | ((nearest == 1) & (dist <= reach) & ~thick)
+    mask = _fill_holes(mask, other | thick)
+    if closing_px > 1:
+        mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE,
+                                _ellipse(closing_px)) > 0
+        mask &= ~other | sel
+    return Segmentation(mask, "classical", pts, barrier, labels,
+                        tuple(int(s) for s in selected))
+
+
+def _reach(other: np.ndarray, max_extend_px: float) -> np.ndarray:
+    """Per-pixel reach (px) of the channel into barrier pixels.
+
+    Where another region faces the channel across a thin outline, unlimited: the
+    nearest-region rule then splits the outline half-way. Elsewhere (a thick wall or
+    the chip's edge beside the channel) at most ``max_extend_px``.
+    """
+    d_other = ndi.distance_transform_edt(~other)
+    thin = d_other <= 2 * max(max_extend_px, 1.0) + 6
+    return np.where(thin, np.inf, max_extend_px)
+
+
+def _fill_holes(mask: np.ndarray, other: np.ndarray) -> np.ndarray:
+    """Fill holes of ``mask`` that hold no pixel of another region (debris, specks)."""
+    n, lab = cv2.connectedComponents((~mask).astype(np.uint8), connectivity=4)
+    if n <= 1:
+        return mask
+    h, w = mask.shape
+    has_other = np.bincount(lab[other], minlength=n) > 0
+    border = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    fill = ~has_other
+    fill[0] = False
+    fill[border] = False
+    return mask | fill[lab]
+
+
+def _points(points, w: int, h: int) -> np.ndarray:
+    if points is None:
+        return np.zeros((0, 2), np.float32)
+    pts = np.asarray(points, np.float32).reshape(-1, 2)
+    for x, y in pts:
+        if not (0 <= x < w and 0 <= y < h):
+            raise SegmentationError(f"point ({x:g}, {y:g}) lies outside the {w}x{h} image")
+    return pts
+
+
+def _regions_at(pts: np.ndarray, labels: np.ndarray, big: set[int]) -> list[int]:
+    """Regions holding the points; a point on an outline takes the nearest big region."""
+    bigmask = np.isin(labels, list(big))
+    _, (iy, ix) = ndi.distance_transform_edt(~bigmask, return_indices=True)
+    out = []
+    for x, y in pts:
+        xi, yi = int(round(x)), int(round(y))
+        lab = int(labels[iy[yi, xi], ix[yi, xi]])
+        if lab not in out:
+            out.append(lab)
+    return out
+
+
+def _rule_region(labels: np.ndarray, stats: np.ndarray, big: np.ndarray,
+                 port_frac: float) -> int:
+    """The documented no-prompt rule: the largest *enclosed* region, where a region is
+    enclosed when it meets the image border along less than ``port_frac`` of the
+    border's length (its inlets/outlets are narrow; the outside of a chip meets the
+    border widely). If no region is enclosed, the largest region."""
+    h, w = labels.shape
+    edge = np.concatenate([labels[0], labels[-1], labels[1:-1, 0], labels[1:-1, -1]])
+    contact = np.bincount(edge, minlength=labels.max() + 1)
+    order = big[np.argsort(-stats[big, cv2.CC_STAT_AREA])]
+    for lab in order:
+        if contact[lab] < port_frac * len(edge):
+            return int(lab)
+    return int(order[0])
+
+
+# ====================================================================== SAM
+
+
+_SAM_TYPES = ("vit_h", "vit_l", "vit_b")
+
+
+def segment_sam(image: np.ndarray, checkpoint: str | Path, points: np.ndarray | None = None,
+                model_type: str | None = None, device: str = "cpu",
+                closing_px: int = 5) -> Segmentation:
+    """Segment with Segment Anything and point prompts (label 1 = channel).
+
+    ``model_type`` (vit_h / vit_l / vit_b) is guessed from the checkpoint's file name
+    when omitted. Without prompts, the deepest point of the classical segmentation is
+    the prompt. Raises :class:`SegmentationError` when ``segment-anything`` is not
+    installed or the checkpoint is missing, or does not match the model type.
+    """
+    try:
+        from segment_anything import SamPredictor, sam_model_registry
+    except ImportError as e:  # optional extra
+        raise SegmentationError(
+            "the SAM backend needs the 'segment-anything' package: pip install "
+            "'microdreamer[sam]' (it pulls torchvision), or use --backend classical") from e
+    path = Path(checkpoint)
+    if not path.is_file():
+        raise SegmentationError(f"SAM checkpoint '{path}' does not exist: download one of "
+                                "sam_vit_h_4b8939.pth / sam_vit_l_0b3195.pth / "
+                                "sam_vit_b_01ec64.pth from the segment-anything release")
+    if model_type is None:
+        model_type = next((t for t in _SAM_TYPES if t in path.name.lower()), "vit_h")
+    if model_type not in sam_model_registry:
+        raise SegmentationError(f"unknown SAM model type '{model_type}': use one of "
+                                f"{sorted(sam_model_registry)}")
+    gray = to_gray(image)
+    h, w = gray.shape
+    pts = _points(points, w, h)
+    if len(pts) == 0:
+        cls = segment_classical(gray)
+        dist = ndi.distance_transform_edt(cls.mask)
+        y, x = np.unravel_index(int(dist.argmax()), dist.shape)
+        pts = np.array([[x, y]], np.float32)
+    try:
+        sam = sam_model_registry[model_type](checkpoint=str(path))
+    except Exception as e:  # a truncated, foreign or mismatched file
+        raise SegmentationError(f"cannot load SAM checkpoint '{path}' as model type "
+                                f"'{model_type}': {e}. Check the file and --sam-model") from e
+    sam.to(device=device)
+    predictor = SamPredictor(sam)
+    rgb = cv2.cvtColor(gray, cv2.COLOR_GRAY2RGB) if np.asarray(image).ndim == 2 else \
+        cv2.cvtColor(np.ascontiguousarray(np.asarray(image)[..., :3]), cv2.COLOR_BGR2RGB)
+    predictor.set_image(rgb)
+    masks, scores, _ = predictor.predict(point_coords=pts.astype(np.float32),
+                                         point_labels=np.ones(len(pts), np.int32),
+                                         multimask_output=True)
+    mask = np.asarray(masks[int(np.argmax(scores))], bool)
+    if closing_px > 1:
+        mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE,
+                                _ellipse(closing_px)) > 0
+    # Fill debris-sized holes only: an island (the racetrack's centre) is a wall.
+    mask = _fill_small_holes(mask, max(16, int(1e-3 * h * w)))
+    return Segmentation(mask, "sam", pts)
+
+
+def _fill_small_holes(mask: np.ndarray, max_area: int) -> np.ndarray:
+    n, lab, stats, _ = cv2.connectedComponentsWithStats((~mask).astype(np.uint8),
+                                                        connectivity=4)
+    small = stats[:, cv2.CC_STAT_AREA] <= max_area
+    small[0] = False
+    return mask | small[lab]
+
+
+def segment(image: np.ndarray, points: np.ndarray | None = None, backend: str = "classical",
+            checkpoint: str | Path | None = None, **kw) -> Segmentation:
+    """Segment a chip image with ``backend`` ``"classical"`` or ``"sam"``."""
+    if backend == "classical":
+        return segment_classical(image, points, **kw)
+    if backend == "sam":
+        if checkpoint is None:
+            raise SegmentationError("the SAM backend needs a checkpoint path (--checkpoint)")
+        return segment_sam(image, checkpoint, points, **kw)
+    raise SegmentationError(f"unknown segmentation backend '{backend}': use classical or sam")
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two bool masks of the same shape."""
+    a, b = np.asarray(a, bool), np.asarray(b, bool)
+    if a.shape != b.shape:
+        raise ValueError(f"masks differ in shape: {a.shape} vs {b.shape}")
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 1.0
