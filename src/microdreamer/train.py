@@ -1,0 +1,434 @@
+"""Synchronous training loop with a fixed training ratio, evaluation and resume.
+
+Training ratio, exactly:
+
+* ``train_ratio`` (this code, as in DreamerV3's ``run.train_ratio``) is the number of
+  **replayed steps** the world model trains on per **environment step**. One update trains
+  on a batch of ``B x T`` replayed steps, so updates per env step = ``train_ratio / (B T)``.
+* The paper's ratio, "steps trained in imagination per environment step", counts imagined
+  steps instead: every replayed step starts an imagined rollout of ``H`` steps (horizon 15),
+  so imagined steps per env step = ``train_ratio * H``.
+
+Example: batch 16 x 32 and ``train_ratio=64`` give one update every 8 env steps and
+960 imagined steps per env step.
+
+Env steps count every step recorded in the replay, one per vector-env step and env,
+including the first observation of each episode (a reset is a camera frame on the bench);
+so after a resume the count is exactly the replay's, and nothing stepped is lost.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from .agent import Agent, AgentConfig
+from .replay import Replay
+from .runs import CheckpointError, RunDir, plot_curves, write_gif
+
+ACTION_KEYS = ("action", "reward", "is_first", "is_terminal")
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run needs; written to ``runs/<name>/config.yaml``."""
+
+    env: str = "microdreamer/Maze-v0"
+    env_kwargs: dict = field(default_factory=dict)
+    preset: str = "tiny"
+    agent: dict = field(default_factory=dict)     # AgentConfig overrides
+    num_envs: int = 4
+    total_steps: int = 50_000
+    train_ratio: float = 64.0                       # replayed steps per env step
+    prefill: int = 2_000                            # random-policy env steps before training
+    batch_size: int | None = None                   # None: the preset's
+    batch_length: int | None = None
+    replay_capacity: int = 500_000
+    replay_recency: float = 0.0
+    eval_every: int = 5_000
+    eval_episodes: int = 10
+    log_every: int = 1_000
+    checkpoint_every: int = 5_000
+    target_success: float | None = None             # stop once eval success reaches it
+    seed: int = 0
+    device: str = "auto"
+    threads: int = 2
+    run_dir: str = "runs/default"
+    seed_replay: str | None = None                  # pre-fill from another run's replay
+    init_checkpoint: str | None = None              # fine-tune from another run's weights
+    mode: str = "sync"                              # "sync" or "parallel" (see parallel.py)
+    min_ratio: float = 16.0                         # parallel mode: adaptive ratio bounds
+    max_ratio: float = 256.0
+    env_delay_s: float = 0.0                        # simulate a camera-rate env (sleep/step)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """Build from a mapping; unknown keys raise a clear error."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown train config key(s) {sorted(unknown)}; known: "
+                             f"{sorted(known)}")
+        return cls(**data)
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` picks CUDA when present, else CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+class SlowEnv(gym.Wrapper):
+    """Sleeps ``delay_s`` per step: a stand-in for a camera-rate bench (10-30 steps/s)."""
+
+    def __init__(self, env: gym.Env, delay_s: float) -> None:
+        super().__init__(env)
+        self.delay_s = delay_s
+
+    def step(self, action):
+        time.sleep(self.delay_s)
+        return self.env.step(action)
+
+
+def make_env(cfg: TrainConfig, seed_offset: int = 0) -> gym.Env:
+    """One environment of the run (slowed down when ``env_delay_s`` is set)."""
+    import microdreamer  # noqa: F401  (registers the ids)
+
+    env = gym.make(cfg.env, **cfg.env_kwargs)
+    if cfg.env_delay_s > 0:
+        env = SlowEnv(env, cfg.env_delay_s)
+    return env
+
+
+def make_vector_env(cfg: TrainConfig) -> gym.vector.VectorEnv:
+    """``num_envs`` copies in a Gymnasium SyncVectorEnv (next-step autoreset)."""
+    return gym.vector.SyncVectorEnv([lambda i=i: make_env(cfg, i) for i in range(cfg.num_envs)],
+                                    autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
+
+
+def evaluate(agent: Agent, cfg: TrainConfig, episodes: int, seed: int,
+             gif_path: Path | None = None) -> dict[str, float]:
+    """Greedy episodes on a fresh env: success rate, return, steps to target, collisions."""
+    env = make_env(cfg)
+    successes, returns, lengths, collisions, frames = [], [], [], [], []
+    for ep in range(episodes):
+        obs, info = env.reset(seed=seed + ep)
+        state, first, done = None, np.array([True]), False
+        ret, n, col = 0.0, 0, 0
+        while not done:
+            if ep == 0 and gif_path is not None:
+                frames.append(obs["image"])
+            batch = {k: v[None] for k, v in obs.items()}
+            action, state = agent.policy(batch, state, first, greedy=True)
+            obs, r, term, trunc, info = env.step(action[0])
+            first = np.array([False])
+            ret, n = ret + float(r), n + 1
+            col += int(info.get("collided", False))
+            done = term or trunc
+        successes.append(bool(info.get("is_success", False)))
+        returns.append(ret)
+        lengths.append(n)
+        collisions.append(col)
+        if ep == 0 and gif_path is not None:
+            frames.append(obs["image"])
+    env.close()
+    if gif_path is not None and frames:
+        write_gif([f.repeat(4, 0).repeat(4, 1) for f in frames], gif_path, fps=8)
+    ok = [n for n, s in zip(lengths, successes, strict=True) if s]
+    return {"eval/success_rate": float(np.mean(successes)),
+            "eval/return": float(np.mean(returns)),
+            "eval/steps_to_target": float(np.mean(ok)) if ok else math.nan,
+            "eval/collisions": float(np.mean(collisions)),
+            "eval/episodes": episodes}
+
+
+class Trainer:
+    """Owns a run: env, agent, replay, run folder, counters; ``run()`` trains to the end."""
+
+    def __init__(self, cfg: TrainConfig, resume: bool = False) -> None:
+        self.cfg = cfg
+        torch.set_num_threads(max(1, cfg.threads))
+        torch.manual_seed(cfg.seed)
+        self.run = RunDir(cfg.run_dir)
+        self.device = resolve_device(cfg.device)
+        probe = make_env(cfg)
+        self.obs_space, self.act_space = probe.observation_space, probe.action_space
+        probe.close()
+        self.agent_cfg = AgentConfig.from_preset(cfg.preset, **cfg.agent)
+        self.batch_size = cfg.batch_size or self.agent_cfg.batch_size
+        self.batch_length = cfg.batch_length or self.agent_cfg.batch_length
+        self.agent = Agent(self.obs_space, self.act_space, self.agent_cfg, device=self.device)
+        self.replay = Replay(self.run.replay_dir, capacity=cfg.replay_capacity,
+                             batch_length=self.batch_length, recency=cfg.replay_recency,
+                             seed=cfg.seed)
+        self.ckpts = self.run.checkpoints(keep_last=3, mode="max")
+        self.env_steps = 0
+        self.updates = 0
+        self.episodes = 0
+        self.best_success = -1.0
+        self.history: list[dict[str, float]] = []
+        if resume:
+            self._resume()
+        else:
+            if len(self.replay):
+                raise FileExistsError(f"{self.run.replay_dir} already holds a replay: resume "
+                                      f"with `microdreamer train --resume {self.run.path}` or "
+                                      "choose another run name")
+            self.run.write_config({"train": dataclasses.asdict(cfg),
+                                   "agent": self.agent_cfg.to_dict()})
+            if cfg.seed_replay:
+                n = self.replay.seed_from(cfg.seed_replay)
+                print(f"seeded the replay with {n} steps from {cfg.seed_replay}")
+            if cfg.init_checkpoint:
+                self._load_weights(Path(cfg.init_checkpoint))
+        self.logger = self.run.logger()
+
+    # ------------------------------------------------------------------ state
+    def checkpoint_state(self) -> dict[str, Any]:
+        """Everything needed to continue: agent (with optimiser), counters."""
+        return {"agent": self.agent.state_dict(), "env_steps": self.env_steps,
+                "updates": self.updates, "episodes": self.episodes,
+                "replay_added": self.replay.num_steps_added, "best_success": self.best_success}
+
+    def save(self, score: float | None = None) -> Path:
+        """Write a checkpoint (atomic; keeps the last 3 and the best by eval success)."""
+        return self.ckpts.save(self.checkpoint_state(), step=self.env_steps, score=score)
+
+    def _load_weights(self, path: Path) -> None:
+        from .runs import load_checkpoint
+
+        state = load_checkpoint(path, required=["agent"])
+        try:
+            self.agent.load_state_dict(state["agent"])
+        except (ValueError, RuntimeError, KeyError) as err:
+            raise CheckpointError(f"{path}: does not fit this agent ({err}); same preset, "
+                                  "observation and action spaces are needed") from None
+
+    def _resume(self) -> None:
+        latest = self.ckpts.latest()
+        if latest is not None:
+            self._load_weights(latest)
+            from .runs import load_checkpoint
+
+            state = load_checkpoint(latest)
+            self.updates = int(state["updates"])
+            self.episodes = int(state["episodes"])
+            self.best_success = float(state["best_success"])
+        # Every stepped record is in the replay, checkpointed or not.
+        self.env_steps = self.replay.num_steps_added
+        print(f"resumed {self.run.path}: {self.env_steps} env steps, {self.updates} updates, "
+              f"replay {len(self.replay)} steps, checkpoint {latest}")
+
+    # ------------------------------------------------------------------ training
+    def train_step(self) -> dict[str, float]:
+        """One gradient update on a replay batch; stops the run on non-finite losses."""
+        batch = self.replay.sample(self.batch_size, self.batch_length)
+        try:
+            metrics = self.agent.train(batch)
+        except RuntimeError as err:
+            if "finite" in str(err):
+                raise RuntimeError(f"{err}\nTraining stopped; the last good checkpoint is "
+                                   f"{self.ckpts.latest()}") from None
+            raise
+        self.updates += 1
+        return metrics
+
+    def updates_due(self, new_env_steps: int) -> float:
+        """Updates owed for ``new_env_steps`` at the configured ratio."""
+        return new_env_steps * self.cfg.train_ratio / (self.batch_size * self.batch_length)
+
+    def maybe_evaluate(self, force: bool = False) -> dict[str, float] | None:
+        """Evaluate (and checkpoint) every ``eval_every`` env steps."""
+        cfg = self.cfg
+        due = self.env_steps // cfg.eval_every > getattr(self, "_last_eval", -1)
+        if not (due or force) or self.env_steps < cfg.prefill:
+            return None
+        self._last_eval = self.env_steps // cfg.eval_every
+        gif = self.run.gifs_dir / f"eval_{self.env_steps:08d}.gif"
+        result = evaluate(self.agent, cfg, cfg.eval_episodes, seed=10_000 + self.env_steps,
+                          gif_path=gif)
+        result["updates"] = self.updates
+        result["train_ratio_achieved"] = self.achieved_ratio()
+        self.logger.log(self.env_steps, result)
+        self.history.append({"step": self.env_steps, **result})
+        success = result["eval/success_rate"]
+        self.best_success = max(self.best_success, success)
+        self.save(score=success)
+        plot_curves(self.run.metrics_path, self.run.plots_dir / "curves.png")
+        return result
+
+    def achieved_ratio(self) -> float:
+        """Replayed steps trained per env step since the start of the run."""
+        trained = self.updates * self.batch_size * self.batch_length
+        return trained / max(self.env_steps, 1)
+
+    def reached_target(self) -> bool:
+        """True once an evaluation reached ``target_success``."""
+        t = self.cfg.target_success
+        return t is not None and bool(self.history) and \
+            self.history[-1]["eval/success_rate"] >= t
+
+    def policy_fn(self, agent: Agent) -> Any:
+        """The acting function of the collector: random during prefill, then ``agent``."""
+
+        def act(obs: dict[str, np.ndarray], state: Any, is_first: np.ndarray):
+            if self.env_steps <= self.cfg.prefill and not self.cfg.init_checkpoint:
+                n = len(is_first)
+                return np.stack([self.act_space.sample() for _ in range(n)]), state
+            return agent.policy(obs, state, is_first)
+
+        return act
+
+    def log_progress(self, metrics: dict[str, float], rate: float,
+                     progress: Any | None) -> None:
+        """Log training metrics, episode statistics and rates every ``log_every`` steps."""
+        record = {f"train/{k}": v for k, v in metrics.items()}
+        record.update(self.collector.episode_stats())
+        record.update({"updates": self.updates, "steps_per_s": rate,
+                       "train_ratio_achieved": self.achieved_ratio(),
+                       "episodes": self.episodes})
+        self.logger.log(self.env_steps, record)
+        if progress is not None:
+            progress(self, record, rate)
+
+    def finish(self) -> dict[str, Any]:
+        """Final evaluation (unless one just ran), checkpoint, summary."""
+        if not self.history or self.history[-1]["step"] != self.env_steps:
+            self.maybe_evaluate(force=True)
+        final = self.history[-1] if self.history else None
+        self.save(score=final["eval/success_rate"] if final else None)
+        self.replay.flush()
+        return self.summary()
+
+    def run_loop(self, progress: Any | None = None) -> dict[str, Any]:
+        """The synchronous loop: step all envs, add to replay, train at the fixed ratio."""
+        cfg = self.cfg
+        self.collector = Collector(self, self.policy_fn(self.agent))
+        owed = 0.0
+        metrics: dict[str, float] = {}
+        t0, steps0, last_log = time.time(), self.env_steps, self.env_steps
+        while self.env_steps < cfg.total_steps and not self.reached_target():
+            n = self.collector.step()
+            if self.env_steps >= cfg.prefill and len(self.replay) >= self.batch_length:
+                owed += self.updates_due(n)
+                while owed >= 1.0:
+                    metrics = self.train_step()
+                    owed -= 1.0
+            if self.env_steps - last_log >= cfg.log_every:
+                last_log = self.env_steps
+                rate = (self.env_steps - steps0) / max(time.time() - t0, 1e-9)
+                self.log_progress(metrics, rate, progress)
+            if self.env_steps % cfg.checkpoint_every < n:
+                self.save()
+            self.maybe_evaluate()
+        self.collector.close()
+        return self.finish()
+
+    def _zero_actions(self, n: int) -> np.ndarray:
+        if isinstance(self.act_space, gym.spaces.Discrete):
+            return np.zeros(n, np.int64)
+        return np.zeros((n, *self.act_space.shape), np.float32)
+
+    def summary(self) -> dict[str, Any]:
+        """Steps, updates, achieved ratio, the eval history and steps to 90% success."""
+        steps_to_90 = next((h["step"] for h in self.history
+                            if h["eval/success_rate"] >= 0.9), None)
+        out = {"run_dir": str(self.run.path), "env_steps": self.env_steps,
+               "updates": self.updates, "episodes": self.episodes,
+               "train_ratio_achieved": self.achieved_ratio(), "steps_to_90": steps_to_90,
+               "final_success": self.history[-1]["eval/success_rate"] if self.history else None,
+               "best_success": self.best_success, "history": self.history}
+        return out
+
+    def close(self) -> None:
+        """Flush and release the replay and the logger."""
+        self.replay.close()
+        self.logger.close()
+
+
+class Collector:
+    """Steps the vector env with an acting function and records every step in the replay.
+
+    The acting function ``act(obs, state, is_first) -> (actions, state)`` is the agent's
+    policy (or random during prefill). One collector per thread.
+    """
+
+    def __init__(self, trainer: Trainer, act: Any) -> None:
+        cfg = trainer.cfg
+        self.trainer, self.act = trainer, act
+        self.venv = make_vector_env(cfg)
+        n = self.n = cfg.num_envs
+        self.obs, _ = self.venv.reset(seed=cfg.seed + trainer.env_steps)
+        self.is_first = np.ones(n, bool)
+        self.is_terminal = np.zeros(n, bool)
+        self.done = np.zeros(n, bool)
+        self.reward = np.zeros(n, np.float32)
+        self.last_action = trainer._zero_actions(n)
+        self.state = None
+        self.ep_return = np.zeros(n)
+        self.returns: list[float] = []
+        self.successes: list[bool] = []
+
+    def step(self) -> int:
+        """Record the current obs of every env, act, step; return the env steps added."""
+        t, n = self.trainer, self.n
+        t.replay.add_batch({**self.obs, "action": self.last_action, "reward": self.reward,
+                            "is_first": self.is_first, "is_terminal": self.is_terminal})
+        t.env_steps += n
+        action, self.state = self.act(self.obs, self.state, self.is_first)
+        prev_done = self.done
+        self.obs, reward, term, trunc, info = self.venv.step(action)
+        self.reward = reward.astype(np.float32)
+        # Envs that were done were reset by this step (next-step autoreset): their
+        # observation opens an episode and the action given to them was ignored.
+        self.is_first = prev_done
+        self.is_terminal = term & ~self.is_first
+        self.done = (term | trunc) & ~self.is_first
+        self.last_action = np.where(_expand(self.is_first, action), t._zero_actions(n), action)
+        self.ep_return += np.where(self.is_first, 0.0, self.reward)
+        success = info.get("is_success", np.zeros(n, bool))
+        for i in np.flatnonzero(self.done):
+            t.episodes += 1
+            self.returns.append(float(self.ep_return[i]))
+            self.successes.append(bool(success[i]))
+        self.ep_return[self.is_first | self.done] = 0.0
+        return n
+
+    def episode_stats(self, window: int = 20) -> dict[str, float]:
+        """Mean return and success of the last ``window`` training episodes."""
+        if not self.returns:
+            return {}
+        return {"train/return": float(np.mean(self.returns[-window:])),
+                "train/success_rate": float(np.mean(self.successes[-window:]))}
+
+    def close(self) -> None:
+        """Close the vector env."""
+        self.venv.close()
+
+
+def _expand(mask: np.ndarray, like: np.ndarray) -> np.ndarray:
+    return mask.reshape(mask.shape + (1,) * (like.ndim - 1))
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: Any | None = None) -> dict[str, Any]:
+    """Train (synchronously or with the parallel actor/learner) and return the summary."""
+    trainer = Trainer(cfg, resume=resume)
+    try:
+        if cfg.mode == "parallel":
+            from .parallel import run_parallel
+
+            return run_parallel(trainer, progress=progress)
+        if cfg.mode != "sync":
+            raise ValueError(f"train mode '{cfg.mode}' unknown; use 'sync' or 'parallel'")
+        return trainer.run_loop(progress=progress)
+    finally:
+        trainer.close()
