@@ -267,9 +267,9 @@ class Trainer:
         return result
 
     def achieved_ratio(self) -> float:
-        """Replayed steps trained per env step since the start of the run."""
+        """Replayed steps trained per env step since training began (after prefill)."""
         trained = self.updates * self.batch_size * self.batch_length
-        return trained / max(self.env_steps, 1)
+        return trained / max(self.env_steps - self.cfg.prefill, 1)
 
     def reached_target(self) -> bool:
         """True once an evaluation reached ``target_success``."""

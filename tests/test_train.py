@@ -1,0 +1,120 @@
+"""Training-system behaviour: ratio accounting, resume after kill -9, adaptive bounds."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from microdreamer.parallel import AdaptiveRatio
+from microdreamer.replay import Replay
+from microdreamer.train import TrainConfig, Trainer, train
+
+# A micro agent: the loop logic under test does not depend on the model's size.
+MICRO = dict(deter=32, hidden=32, stoch=4, classes=4, blocks=1, units=32, cnn_depth=4,
+             mlp_layers=1)
+ENV_KW = {"layout_kwargs": {"cells": 2}, "max_steps": 30}
+
+
+def micro_cfg(tmp_path: Path, **kw) -> TrainConfig:
+    base = dict(env_kwargs=ENV_KW, agent=MICRO, num_envs=2, total_steps=240, prefill=80,
+                batch_size=2, batch_length=8, train_ratio=4.0, eval_every=10_000,
+                eval_episodes=1, log_every=40, checkpoint_every=80, threads=1,
+                run_dir=str(tmp_path / "run"))
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_sync_ratio_matches_config(tmp_path):
+    cfg = micro_cfg(tmp_path)
+    summary = train(cfg)
+    trained_steps = summary["updates"] * cfg.batch_size * cfg.batch_length
+    # Updates start after prefill: ratio over the post-prefill steps is the configured one.
+    assert trained_steps / (cfg.total_steps - cfg.prefill) == pytest.approx(cfg.train_ratio,
+                                                                            abs=0.3)
+    run = Path(cfg.run_dir)
+    assert (run / "config.yaml").is_file() and (run / "metrics.jsonl").is_file()
+    assert list((run / "checkpoints").glob("ckpt-*.pt"))
+    assert list((run / "gifs").glob("*.gif")) and (run / "plots" / "curves.png").is_file()
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert any("eval/success_rate" in r for r in lines)
+    assert any("train_ratio_achieved" in r for r in lines)
+
+
+def test_replay_records_episode_boundaries(tmp_path):
+    cfg = micro_cfg(tmp_path, total_steps=120, train_ratio=0.5)
+    train(cfg)
+    with Replay(Path(cfg.run_dir) / "replay") as replay:
+        batch = replay.sample(4, 30)
+    first, term = batch["is_first"], batch["is_terminal"]
+    # The step after a terminal one opens an episode; no action is stored with is_first.
+    after_term = np.roll(term, 1, axis=1)[:, 1:]
+    assert np.all(first[:, 1:][after_term])
+    assert np.all(batch["action"][first] == 0) and np.all(batch["reward"][first] == 0)
+
+
+CRASH_SCRIPT = """
+import sys
+from microdreamer.train import TrainConfig, train
+cfg = TrainConfig(**{cfg!r})
+train(cfg)
+"""
+
+
+def test_resume_after_kill(tmp_path):
+    cfg = micro_cfg(tmp_path, total_steps=100_000, train_ratio=1.0)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-c", CRASH_SCRIPT.format(cfg=cfg.__dict__)],
+                            env=env)
+    ckpts = Path(cfg.run_dir) / "checkpoints"
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(ckpts.glob("ckpt-*.pt"))) < 2:
+        time.sleep(0.2)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert list(ckpts.glob("ckpt-*.pt")), "the run wrote no checkpoint before the kill"
+    with Replay(Path(cfg.run_dir) / "replay") as replay:
+        stepped = replay.num_steps_added
+    cfg2 = micro_cfg(tmp_path, total_steps=stepped + 40, train_ratio=1.0)
+    trainer = Trainer(cfg2, resume=True)
+    try:
+        assert trainer.env_steps == stepped and len(trainer.replay) == stepped
+        assert trainer.updates > 0
+        summary = trainer.run_loop()
+        assert summary["env_steps"] >= stepped + 40
+    finally:
+        trainer.close()
+
+
+def test_fresh_run_refuses_existing_replay(tmp_path):
+    cfg = micro_cfg(tmp_path, total_steps=90)
+    train(cfg)
+    with pytest.raises(FileExistsError, match="resume"):
+        Trainer(cfg)
+
+
+def test_adaptive_ratio_rule():
+    ctl = AdaptiveRatio(10, 100)
+    assert ctl.update(0.0) == 100
+    assert ctl.update(0.5) == pytest.approx(55)
+    assert ctl.update(0.2) == 100  # success fell: train hard
+    assert ctl.update(1.0) == pytest.approx(10)
+    with pytest.raises(ValueError):
+        AdaptiveRatio(0, 10)
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.03])
+def test_parallel_ratio_stays_in_bounds(tmp_path, delay):
+    cfg = micro_cfg(tmp_path, mode="parallel", total_steps=200, prefill=60, min_ratio=2.0,
+                    max_ratio=6.0, env_delay_s=delay)
+    summary = train(cfg)
+    trained = summary["updates"] * cfg.batch_size * cfg.batch_length
+    ratio = trained / (summary["env_steps"] - cfg.prefill)
+    # The actor waits below min_ratio; the learner pauses above the target (<= max_ratio).
+    assert cfg.min_ratio * 0.7 <= ratio <= cfg.max_ratio * 1.2, summary
