@@ -176,6 +176,7 @@ class Trainer:
         self.episodes = 0
         self.best_success = -1.0
         self.history: list[dict[str, float]] = []
+        self.started = time.time()
         if resume:
             self._resume()
         else:
@@ -258,6 +259,7 @@ class Trainer:
                           gif_path=gif)
         result["updates"] = self.updates
         result["train_ratio_achieved"] = self.achieved_ratio()
+        result["wall_s"] = time.time() - self.started
         self.logger.log(self.env_steps, result)
         self.history.append({"step": self.env_steps, **result})
         success = result["eval/success_rate"]

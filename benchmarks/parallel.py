@@ -1,0 +1,63 @@
+"""Parallel actor/learner against the synchronous loop on a slow (camera-rate) env.
+
+Both train the same agent on the same task with the env slowed to ``--env-rate`` steps/s
+(a sleep per step, as a bench camera imposes). The sync loop alternates stepping and
+training at a fixed ratio; the parallel loop trains while the env waits, with the
+adaptive ratio between ``--min-ratio`` and ``--max-ratio``. Headline:
+``wallclock_speedup`` (sync wall time / parallel wall time to the success threshold; when
+a run never reaches it, its whole wall time is a lower bound) and ``achieved_ratio``.
+"""
+
+from __future__ import annotations
+
+import time
+
+try:
+    from common import parser, write_result
+    from training import plot_success, run, wall_to
+except ImportError:
+    from benchmarks.common import parser, write_result
+    from benchmarks.training import plot_success, run, wall_to
+
+
+def main() -> None:
+    """Run sync and parallel and write the JSON and PNG."""
+    started = time.time()
+    p = parser("parallel", __doc__.splitlines()[0])
+    p.add_argument("--env-rate", type=float, default=20.0, help="env steps per second")
+    p.add_argument("--budget", type=int, default=6_000, help="env steps at most")
+    p.add_argument("--threshold", type=float, default=0.8)
+    p.add_argument("--train-ratio", type=float, default=64.0, help="the sync loop's ratio")
+    p.add_argument("--min-ratio", type=float, default=32.0)
+    p.add_argument("--max-ratio", type=float, default=512.0)
+    p.add_argument("--cells", type=int, default=2)
+    args = p.parse_args()
+    base = dict(env="microdreamer/Maze-v0",
+                env_kwargs={"layout_kwargs": {"cells": args.cells}, "max_steps": 100},
+                env_delay_s=1.0 / args.env_rate, num_envs=1, total_steps=args.budget,
+                prefill=500, eval_every=500, eval_episodes=10, target_success=args.threshold,
+                log_every=250)
+    if args.quick:
+        base.update(total_steps=300, prefill=100, eval_every=150, eval_episodes=2,
+                    target_success=None, env_delay_s=0.005)
+    sync = run("sync", **base, mode="sync", train_ratio=args.train_ratio)
+    par = run("parallel", **base, mode="parallel", min_ratio=args.min_ratio,
+              max_ratio=args.max_ratio)
+    t_sync = wall_to(sync["history"], args.threshold)
+    t_par = wall_to(par["history"], args.threshold)
+    reached = {"sync": t_sync is not None, "parallel": t_par is not None}
+    t_sync = t_sync if t_sync is not None else sync["wall_s"]
+    t_par = t_par if t_par is not None else par["wall_s"]
+    headline = {"wallclock_speedup": round(t_sync / t_par, 2),
+                "achieved_ratio": round(par["train_ratio_achieved"], 1),
+                "sync_wall_s": round(t_sync, 1), "parallel_wall_s": round(t_par, 1),
+                "reached_threshold": reached, "env_rate": args.env_rate,
+                "threshold": args.threshold}
+    path = write_result("parallel", args, headline, {"sync": sync, "parallel": par}, started)
+    plot_success({"sync": sync["history"], "parallel": par["history"]},
+                 path.with_suffix(".png"), x="wall_s", xlabel="wall-clock s",
+                 threshold=args.threshold)
+
+
+if __name__ == "__main__":
+    main()

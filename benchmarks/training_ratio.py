@@ -1,0 +1,58 @@
+"""Training-ratio sweep: env steps to a success threshold for each training ratio.
+
+Reproduces the paper's finding that higher ratios need fewer environment interactions.
+The ratio is DreamerV3's (replayed steps trained per env step; see microdreamer.train).
+Each ratio gets the same env-step budget; higher ratios cost more wall time per env step,
+so the largest ones run only where the budget allows (``--ratios``).
+Headline: ``steps_to_90`` per ratio (None: not reached within the budget).
+"""
+
+from __future__ import annotations
+
+import time
+
+try:
+    from common import parser, write_result
+    from training import plot_success, run, steps_to
+except ImportError:
+    from benchmarks.common import parser, write_result
+    from benchmarks.training import plot_success, run, steps_to
+
+
+def main() -> None:
+    """Run the sweep and write its JSON and PNG."""
+    started = time.time()
+    p = parser("training_ratio", __doc__.splitlines()[0])
+    p.add_argument("--ratios", type=float, nargs="+", default=[1, 10, 100])
+    p.add_argument("--env", default="microdreamer/Maze-v0")
+    p.add_argument("--cells", type=int, default=2)
+    p.add_argument("--max-steps", type=int, default=100)
+    p.add_argument("--budget", type=int, default=12_000, help="env steps per ratio")
+    p.add_argument("--threshold", type=float, default=0.9)
+    args = p.parse_args()
+    runs = {}
+    for ratio in args.ratios:
+        cfg = dict(env=args.env,
+                   env_kwargs={"layout_kwargs": {"cells": args.cells},
+                               "max_steps": args.max_steps},
+                   total_steps=args.budget, train_ratio=ratio, prefill=1_000,
+                   eval_every=max(args.budget // 8, 500), eval_episodes=20,
+                   target_success=args.threshold, num_envs=4, log_every=1_000)
+        if args.quick:
+            cfg.update(total_steps=400, prefill=200, eval_every=200, eval_episodes=2,
+                       train_ratio=min(ratio, 8.0), target_success=None)
+        runs[ratio] = run(f"ratio_{ratio:g}", **cfg)
+        print(f"ratio {ratio:g}: steps_to_{args.threshold:g} = "
+              f"{steps_to(runs[ratio]['history'], args.threshold)}, "
+              f"wall {runs[ratio]['wall_s']:.0f} s")
+    headline = {"steps_to_90": {f"{r:g}": steps_to(s["history"], args.threshold)
+                                for r, s in runs.items()},
+                "budget_env_steps": args.budget, "threshold": args.threshold}
+    detail = {f"{r:g}": s for r, s in runs.items()}
+    path = write_result("training_ratio", args, headline, detail, started)
+    plot_success({f"ratio {r:g}": s["history"] for r, s in runs.items()},
+                 path.with_suffix(".png"), threshold=args.threshold)
+
+
+if __name__ == "__main__":
+    main()
