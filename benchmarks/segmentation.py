@@ -76,8 +76,8 @@ def main() -> None:
                  "false_pos_px": int((seg.mask & ~truth).sum()),
                  "false_neg_px": int((~seg.mask & truth).sum()), "truth_px": int(truth.sum()),
                  "note": "the lab's truth excludes the inlet/outlet stubs at the corners and "
-                         "ends ~2 px inside the outline; the classical mask keeps the stubs "
-                         "and splits the outline half-way"}
+                         "ends ~2 px inside the outline; the classical mask cuts narrow "
+                         "ports at the image edge and splits the outline on its centre line"}
         print(f"racetrack photo IoU {photo['iou_no_prompt']:.4f}")
     headline = {"min_iou_synthetic": round(min(r["iou"] for r in rows), 4),
                 "racetrack_photo_iou": round(photo["iou_no_prompt"], 4) if photo else None}

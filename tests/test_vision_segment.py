@@ -38,6 +38,43 @@ def test_synthetic_iou(name, style):
     assert iou(seg.mask, truth) >= 0.95
 
 
+def test_outline_gap_does_not_leak():
+    # Regression: a 6x6 maze, noisy outline style at 400x400 (the benchmark's former
+    # worst case, IoU 0.66): a 2-px gap in a faint outline joined the channel to the
+    # walls and the outside.
+    style = MicroscopeStyle(noise_sigma=10, blur_sigma=1.5, illumination=0.4,
+                            crosshair=True, n_debris=100)
+    ren = MicroscopeRenderer(layouts.maze(cells=6, seed=2), (400, 400), style, seed=2)
+    image, truth = ren.chip_image(2)
+    assert iou(segment_classical(image).mask, truth) >= 0.95
+
+
+def test_bridge_gaps_along_lines_only():
+    from microdreamer.vision.segment import bridge_gaps, line_orientation
+
+    img = np.full((60, 80), 200, np.uint8)
+    cv2.line(img, (5, 20), (74, 20), 90, 2)  # an outline with a 4-px gap ...
+    img[18:23, 38:42] = 200
+    cv2.line(img, (5, 26), (74, 26), 90, 2)  # ... and a parallel one 6 px away
+    lines = img < 150
+    angle, coherence = line_orientation(cv2.GaussianBlur(img.astype(np.float32), (0, 0), 1))
+    out = bridge_gaps(lines, angle, coherence, length=9)
+    assert out[20, 38:42].all()  # the gap is closed
+    assert not out[23:25, 10:70].any()  # the strip between the lines stays free
+
+
+def test_ports_cut_at_image_edge():
+    mask = np.zeros((200, 200), bool)
+    mask[40:160, 40:160] = True  # chip body
+    mask[90:110, 0:40] = True  # a narrow inlet running off the left edge
+    image = np.where(mask, 200, 90).astype(np.uint8)
+    seg = segment_classical(image)
+    assert not seg.mask[:, :30].any()
+    assert seg.mask[50:150, 50:150].all()
+    kept = segment_classical(image, points=[[10, 100]])
+    assert kept.mask[95:105, 5:30].all()
+
+
 def test_point_prompt_picks_region():
     lay = layouts.racetrack()
     ren = MicroscopeRenderer(lay, (400, 400))

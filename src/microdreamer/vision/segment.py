@@ -8,20 +8,32 @@ Two backends return the same :class:`Segmentation`:
   case (both are bright), so the classical backend finds *barriers* instead:
 
   1. flatten uneven illumination (a quadratic surface fitted to the bright pixels);
-  2. barriers = thin dark structures (black-hat above a noise-relative threshold) plus
-     large dark areas (Otsu on the flattened image, kept only where they are thick);
+  2. barriers = thin dark structures (black-hat above a noise-relative threshold, with
+     hysteresis) plus filled dark walls (cut at half contrast: the midpoint of the two
+     Otsu classes' medians on the smoothed, flattened image);
   3. remove an eyepiece crosshair (dark rows/columns spanning the whole image) and
      bridge the outlines it crossed;
-  4. enclosed regions = 4-connected components of the non-barrier pixels;
-  5. choose which regions are channel: those containing the point prompts, or, with no
+  4. repair gaps in outlines *along the outlines only*: barrier pixels with a clear
+     local direction (structure tensor) are grouped by direction and each group is
+     closed with a short line of its own direction (``2 * line_px + 1`` px). The two
+     ends of an interrupted outline join; the two parallel outlines of a channel or of
+     a thin wall never do (no point of one lies along the other's direction), so a
+     noisy or faint outline no longer lets the channel leak into the walls/outside;
+  5. enclosed regions = 4-connected components of the non-barrier pixels;
+  6. choose which regions are channel: those containing the point prompts, or, with no
      prompt, **the largest enclosed region**: one that meets the image border along
      less than ``port_frac`` (10%) of the border's length (the outside of a chip meets
      the border widely, a channel at most through its narrow inlets); if no region is
      enclosed, the largest one;
-  6. barrier pixels go to their nearest region (an outline is split half-way between
-     the channel and the wall beside it; at most ``max_extend_px`` into a thick wall),
-     debris inside the channel is filled (holes that hold no other region), and a
-     morphological closing cleans the result.
+  7. barrier pixels go to their nearest region; near the half-way line between the
+     channel and another region the outline's centre decides (a pixel is channel while
+     the image brightens from it toward the channel), so an outline is split at its
+     centre line; into a filled wall the channel grows up to the wall's half-contrast
+     edge, elsewhere at most ``max_extend_px``. Debris inside the channel is filled
+     (holes that hold no other region), and a morphological closing cleans the result;
+  8. inlet/outlet ports that run off the image edge and are narrower than half the
+     channel's widest width are cut off at their neck (the chip's body is the working
+     area, as in the lab's segmentation); a channel inside the frame is unchanged.
 
 * ``sam``: Segment Anything (``pip install 'microdreamer[sam]'`` and a checkpoint
   file) with point prompts; without prompts the deepest point of the classical
@@ -221,6 +233,20 @@ def find_barriers(gray: np.ndarray, line_px: float = 4.0, k_sigma: float = 6.0,
     wider picks them; ``k_sigma`` sets the threshold in units of the noise. The second
     map holds the dark areas too thick to be outlines or debris (filled walls, posts).
     """
+    maps = _barrier_maps(gray, line_px, k_sigma, crosshair)
+    return maps.lines, maps.thick
+
+
+@dataclass
+class _Barriers:
+    lines: np.ndarray  # all barrier pixels (outlines, filled walls, debris)
+    walls: np.ndarray  # filled dark walls, cut at half contrast (empty for outline chips)
+    thick: np.ndarray  # the part of ``walls`` too thick to be an outline or debris
+    smooth: np.ndarray  # flattened, lightly smoothed image (field at ~200)
+
+
+def _barrier_maps(gray: np.ndarray, line_px: float, k_sigma: float,
+                  crosshair: bool) -> _Barriers:
     g = gray.astype(np.float32)
     illum = illumination(gray)
     flat = g / illum * 200.0  # bright field at ~200 whatever the lighting
@@ -240,25 +266,94 @@ def find_barriers(gray: np.ndarray, line_px: float = 4.0, k_sigma: float = 6.0,
     # Large dark areas (filled walls): dark on the flattened image and thick.
     dark = flat < 0.5 * (200.0 + np.percentile(flat, 1))
     thick = cv2.morphologyEx(dark.astype(np.uint8), cv2.MORPH_OPEN, k) > 0
-    thick_walls = np.zeros_like(thick)
+    walls = np.zeros_like(thick)
+    thick_walls = walls
     if thick.mean() > 0.02:
-        otsu, _ = cv2.threshold(np.clip(flat, 0, 255).astype(np.uint8), 0, 255,
-                                cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-        walls = flat < otsu
+        # The wall's edge is where the (blurred) step is half-way between the wall and
+        # the field levels: the midpoint of the two Otsu classes' medians.
+        img8 = np.clip(smooth, 0, 255).astype(np.uint8)
+        otsu, _ = cv2.threshold(img8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+        lo, hi = smooth[img8 <= otsu], smooth[img8 > otsu]
+        mid = 0.5 * (float(np.median(lo)) + float(np.median(hi))) if lo.size and hi.size \
+            else float(otsu)
+        walls = smooth < mid
         walls = cv2.morphologyEx(walls.astype(np.uint8), cv2.MORPH_OPEN, _ellipse(3)) > 0
         lines |= walls
         thick_walls = cv2.morphologyEx(walls.astype(np.uint8), cv2.MORPH_OPEN, k) > 0
     if crosshair:
         lines = _remove_crosshair(lines)
-    # Bridge one-pixel gaps in faint outlines.
+    # Bridge one-pixel gaps in faint outlines, then longer gaps along each outline's
+    # own direction (never across a channel).
     lines = cv2.morphologyEx(lines.astype(np.uint8), cv2.MORPH_CLOSE, _ellipse(3)) > 0
-    return lines, thick_walls
+    angle, coherence = line_orientation(smooth)
+    lines = bridge_gaps(lines, angle, coherence, int(round(2 * line_px)) + 1)
+    return _Barriers(lines, walls, thick_walls, smooth)
+
+
+def _line_kernel(length: int, angle: float) -> np.ndarray:
+    """A 1-px digital line of ``length`` (odd) px through the centre at ``angle`` (rad)."""
+    k = np.zeros((length, length), np.uint8)
+    c = length // 2
+    dx, dy = c * np.cos(angle), c * np.sin(angle)
+    cv2.line(k, (int(round(c - dx)), int(round(c - dy))),
+             (int(round(c + dx)), int(round(c + dy))), 1, 1)
+    return k
+
+
+def line_orientation(image: np.ndarray, sigma: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """Local line direction (rad in [0, pi), along the structure) and its coherence
+    (0 = no direction, 1 = a clean straight edge or line) from the structure tensor of
+    ``image`` integrated over a Gaussian of ``sigma`` px."""
+    g = image.astype(np.float32)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    jxx = cv2.GaussianBlur(gx * gx, (0, 0), sigma)
+    jyy = cv2.GaussianBlur(gy * gy, (0, 0), sigma)
+    jxy = cv2.GaussianBlur(gx * gy, (0, 0), sigma)
+    # Gradient direction is 0.5 atan2(2 Jxy, Jxx - Jyy); the line runs across it.
+    angle = (0.5 * np.arctan2(2 * jxy, jxx - jyy) + np.pi / 2) % np.pi
+    coherence = np.sqrt((jxx - jyy) ** 2 + 4 * jxy ** 2) / (jxx + jyy + 1e-6)
+    return angle, coherence
+
+
+def bridge_gaps(lines: np.ndarray, angle: np.ndarray, coherence: np.ndarray,
+                length: int = 9, n_angles: int = 16, min_coherence: float = 0.5,
+                min_px: int | None = None) -> np.ndarray:
+    """Close gaps shorter than ``length`` px in outlines, only *along* the outlines.
+
+    ``angle`` and ``coherence`` give each pixel's local line direction (see
+    :func:`line_orientation`). Barrier pixels with a clear direction (coherence at
+    least ``min_coherence``) that belong to outline pieces of at least ``min_px`` px are
+    grouped by direction (``n_angles`` bins); each group is closed with a straight
+    line of ``length`` px of its own direction. So the two ends of an interrupted
+    outline join, while the two outlines of a channel or of a thin wall (parallel,
+    side by side) never do, nor do debris specks (small, no direction).
+    """
+    length = max(3, int(length) | 1)
+    if min_px is None:
+        min_px = 2 * length
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(lines.astype(np.uint8),
+                                                        connectivity=8)
+    big = stats[:, cv2.CC_STAT_AREA] >= min_px
+    big[0] = False
+    oriented = big[lab] & (coherence >= min_coherence)
+    if not oriented.any():
+        return lines
+    bins = np.round(angle / np.pi * n_angles).astype(np.int32) % n_angles
+    out = lines.copy()
+    for i in range(n_angles):
+        sel = oriented & (bins == i)
+        if sel.sum() >= 2:
+            k = _line_kernel(length, i * np.pi / n_angles)
+            out |= cv2.morphologyEx(sel.astype(np.uint8), cv2.MORPH_CLOSE, k) > 0
+    return out
 
 
 def segment_classical(image: np.ndarray, points: np.ndarray | None = None, *,
                       line_px: float = 4.0, min_region_frac: float = 2e-4,
                       port_frac: float = 0.1, max_extend_px: float = 1.5,
-                      closing_px: int = 3, crosshair: bool = True) -> Segmentation:
+                      closing_px: int = 3, crosshair: bool = True,
+                      cut_ports: bool = True) -> Segmentation:
     """Segment a chip image with the classical backend (see the module docstring).
 
     Args:
@@ -272,6 +367,8 @@ def segment_classical(image: np.ndarray, points: np.ndarray | None = None, *,
         max_extend_px: how far the channel may grow into a thick wall beside it.
         closing_px: final morphological closing (the paper's cleaning step); 0 = none.
         crosshair: remove an eyepiece crosshair overlay.
+        cut_ports: cut off inlet/outlet ports that run off the image edge (see
+            :func:`_cut_ports`).
     """
     gray = to_gray(image)
     h, w = gray.shape
@@ -279,7 +376,8 @@ def segment_classical(image: np.ndarray, points: np.ndarray | None = None, *,
         raise SegmentationError(f"image is {w}x{h} px: too small to segment (>= 8x8)")
     if int(gray.max()) - int(gray.min()) < 10:
         raise SegmentationError("image is blank (no contrast): check exposure and focus")
-    barrier, thick = find_barriers(gray, line_px=line_px, crosshair=crosshair)
+    maps = _barrier_maps(gray, line_px, 6.0, crosshair)
+    barrier, thick = maps.lines, maps.thick
     n, labels, stats, _ = cv2.connectedComponentsWithStats((~barrier).astype(np.uint8),
                                                            connectivity=4)
     areas = stats[:, cv2.CC_STAT_AREA].copy()
@@ -297,32 +395,77 @@ def segment_classical(image: np.ndarray, points: np.ndarray | None = None, *,
         selected = [_rule_region(labels, stats, big, port_frac)]
     sel = np.isin(labels, selected)
     other = np.isin(labels, [b for b in big if b not in selected])
-    # Every non-region pixel (outline, debris, tiny region) joins its nearest region.
-    region_label = np.where(sel, 1, np.where(other, 2, 0)).astype(np.uint8)
-    dist, (iy, ix) = ndi.distance_transform_edt(region_label == 0, return_indices=True)
-    nearest = region_label[iy, ix]
-    reach = _reach(other, max_extend_px)
-    # Filled walls are walls: the channel stops at their edge (Otsu's midpoint).
-    mask = sel | ((nearest == 1) & (dist <= reach) & ~thick)
+    # Every non-region pixel (outline, debris, tiny region) joins its nearest region;
+    # near the half-way line between the channel and another region, the outline's
+    # centre decides instead (a pixel joins the channel while the image still darkens
+    # from it away from the channel: it lies on the channel's side of the line).
+    d_sel, (iy, ix) = ndi.distance_transform_edt(~sel, return_indices=True)
+    d_other = ndi.distance_transform_edt(~other)
+    reach = _reach(d_other, maps.walls, max_extend_px, line_px)
+    gy, gx = np.gradient(maps.smooth)
+    yy, xx = np.indices(sel.shape)
+    toward = gx * (ix - xx) + gy * (iy - yy) > 0  # brighter toward the channel
+    margin = _SPLIT_MARGIN_PX
+    join = (d_sel + margin < d_other) | ((np.abs(d_sel - d_other) <= margin) & toward)
+    # Filled walls are walls: the channel stops at their edge (half contrast).
+    mask = sel | (join & (d_sel <= reach) & ~maps.walls)
     mask = _fill_holes(mask, other | thick)
     if closing_px > 1:
         mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE,
                                 _ellipse(closing_px)) > 0
         mask &= ~other | sel
+    if cut_ports:
+        mask = _cut_ports(mask, pts)
     return Segmentation(mask, "classical", pts, barrier, labels,
                         tuple(int(s) for s in selected))
 
 
-def _reach(other: np.ndarray, max_extend_px: float) -> np.ndarray:
+_SPLIT_MARGIN_PX = 1.5
+
+
+def _reach(d_other: np.ndarray, walls: np.ndarray, max_extend_px: float,
+           line_px: float) -> np.ndarray:
     """Per-pixel reach (px) of the channel into barrier pixels.
 
-    Where another region faces the channel across a thin outline, unlimited: the
-    nearest-region rule then splits the outline half-way. Elsewhere (a thick wall or
-    the chip's edge beside the channel) at most ``max_extend_px``.
+    Where another region faces the channel across a thin outline (``d_other``: distance
+    to it), unlimited: the split rule then cuts the outline at its centre. Beside a
+    filled wall, up to ``line_px``: the wall's half-contrast edge stops the channel
+    (the black-hat also marks the blurred rim in front of it). Elsewhere (an outline
+    with nothing beyond, the chip's edge) at most ``max_extend_px``.
     """
-    d_other = ndi.distance_transform_edt(~other)
     thin = d_other <= 2 * max(max_extend_px, 1.0) + 6
-    return np.where(thin, np.inf, max_extend_px)
+    reach = np.full(d_other.shape, float(max_extend_px), np.float32)
+    if walls.any():
+        near_wall = ndi.distance_transform_edt(~walls) <= line_px
+        reach[near_wall] = max(float(max_extend_px), float(line_px))
+    reach[thin] = np.inf
+    return reach
+
+
+def _cut_ports(mask: np.ndarray, pts: np.ndarray, frac: float = 0.5) -> np.ndarray:
+    """Cut off the inlet/outlet ports: channel parts that reach the image border and are
+    narrower than ``frac`` of the channel's widest width (they lie outside the opening
+    of the mask by a disk of radius ``frac`` x its maximal clearance). The chip's
+    working area is its body, as in the lab's own segmentation; a port holding a point
+    prompt is kept. A channel that does not reach the border is unchanged."""
+    h, w = mask.shape
+    if not (mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()):
+        return mask
+    clear = ndi.distance_transform_edt(mask)
+    r = frac * float(clear.max())
+    if r < 2:
+        return mask
+    body = ndi.distance_transform_edt(~(clear > r)) <= r
+    n, lab = cv2.connectedComponents((mask & ~body).astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return mask
+    edge = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    cut = np.zeros(n, bool)
+    cut[edge] = True
+    cut[0] = False
+    for x, y in pts:
+        cut[lab[int(round(y)), int(round(x))]] = False
+    return mask & ~cut[lab]
 
 
 def _fill_holes(mask: np.ndarray, other: np.ndarray) -> np.ndarray:
