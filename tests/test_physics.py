@@ -59,7 +59,8 @@ def test_wall_mobility_factors():
 def test_each_pzt_pushes_along_its_direction(pzt):
     """A PZT pushes the swarm away from its side (along the wave), on average."""
     lay = open_chamber(800)
-    cfg = PhysicsConfig(latency_frames=0, bias_um_s=(0.0, 0.0), noise_um=0.1,
+    cfg = PhysicsConfig(latency_frames=0, bias_um_s=(0.0, 0.0), noise_um=0.1, noise_dof=30,
+                        burst_shape=0,
                         gain_um_s=tuple(map(tuple, BENCH_DIRECTIONS * 100.0)))
     phys = SwarmPhysics(lay, cfg)
     s = phys.reset(400, 400, np.random.default_rng(pzt))

@@ -83,7 +83,7 @@ class MicroRobotEnv(gym.Env):
                  flow_pulse_amplitude: float | None = None,
                  flow_pulse_hz: float | None = None,
                  randomize: bool | Randomization | dict = False,
-                 action_type: str = "discrete", drive_vpp: float = 10.0,
+                 action_type: str = "discrete", drive_vpp: float = 6.0,
                  drive_freq_hz: float = 2.5e6, amplitude_levels: int = 3,
                  frequency_levels: int = 3, frame_skip: int = 4, max_steps: int = 400,
                  target_mode: str = "layout", target_distance_um: tuple = (60.0, 200.0),

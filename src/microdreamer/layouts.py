@@ -327,7 +327,7 @@ def _edge_ports(mask: np.ndarray, side: str) -> np.ndarray:
 # ====================================================================== generators
 
 
-def maze(cells: int | tuple[int, int] = 4, corridor_um: float = 60.0, wall_um: float = 12.0,
+def maze(cells: int | tuple[int, int] = 4, corridor_um: float = 80.0, wall_um: float = 20.0,
          um_per_px: float = 2.0, seed: int = 0) -> Layout:
     """A perfect maze (one path between any two cells) by randomised depth-first search.
 

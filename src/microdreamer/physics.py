@@ -13,7 +13,8 @@ Model (sources in ``PHYSICS.md`` of the project notes):
   averages the response over a log-normal size distribution. The net effect of PZT *i* is a
   drift velocity ``gain[i] * (Vpp / vpp_ref)^2 * S(f) / S(f_ref)``, where ``gain[i]`` is a
   2-vector per PZT fitted to the lab's bench logs (not an ideal unit vector: the real
-  axes are anisotropic) and a persistent ``bias`` velocity is added while any PZT is on.
+  axes are anisotropic) and a persistent ``bias`` velocity (left/right PZTs also push +y on
+  the bench) is added in proportion to the total drive factor, so it scales with power.
 * Size. The force on the cluster grows with its projected area (R^2) and the Stokes drag
   with R (``6 pi mu R v``), so the drift speed scales as ``R / radius_ref``.
 * Overdamped motion (particle Reynolds number << 1): velocity = force / drag, no inertia.
@@ -64,9 +65,9 @@ BENCH_UM_PER_PX = 2.0
 # Fitted by benchmarks/calibration.py to the lab's two bench runs (vascular chip at
 # BENCH_UM_PER_PX, 33 fps): drift velocity per PZT (um/s) at the reference drive, and
 # the common bias.
-BENCH_GAIN_UM_S = np.array([[26.4, 108.1], [87.7, -8.0], [-61.7, -1.6], [7.6, -41.0],
-                            [68.3, 39.6], [-73.5, 76.6], [51.4, -53.3], [-124.0, -111.7]])
-BENCH_BIAS_UM_S = np.array([-7.0, 10.6])
+BENCH_GAIN_UM_S = np.array([[156.1, 776.2], [560.0, -121.1], [-362.2, -59.5], [60.6, -320.7],
+                            [376.0, 264.3], [-382.5, 542.2], [191.3, -319.9], [-578.7, -744.3]])
+BENCH_BIAS_UM_S = np.array([-44.7, 123.3])
 
 
 @dataclass
@@ -95,11 +96,11 @@ class PhysicsConfig:
     radius_max_um: float = 30.0
     shrink_on_collision: float = 0.97
     aggregation_rate: float = 0.01    # relative radius growth per second by aggregation
-    noise_um: float = 0.55            # scale of the per-frame Student-t random displacement
-    noise_dof: float = 1.6            # degrees of freedom (heavy tail)
+    noise_um: float = 0.425           # scale of the per-frame Student-t random displacement
+    noise_dof: float = 1.0            # degrees of freedom (heavy tail)
     noise_clip_um: float = 60.0       # no single frame jumps farther than this
-    burst_shape: float = 0.0          # Gamma shape k of the per-frame push factor (0: steady)
-    latency_frames: int = 3
+    burst_shape: float = 0.59         # Gamma shape k of the per-frame push factor (0: steady)
+    latency_frames: int = 5
     wall_mobility: bool = True
     contact_um: float = 1.0           # gap below which the swarm is on the wall
     flow_speed_um_s: float = 0.0      # mean flow speed U0 (0: no flow)
@@ -130,12 +131,13 @@ class PhysicsConfig:
         """The lab's own kinematic simulator: ideal directions, fast, little noise.
 
         Reproduces its behaviour for comparison: each PZT moves the swarm along its ideal
-        direction at ~5x the bench's drift, with no bias, latency or wall mobility drop.
+        direction at 200 um/s, with no bias, bursts, latency or wall mobility drop.
         """
         n = overrides.get("n_pzt", 8)
         dirs = BENCH_DIRECTIONS if n == 8 else BENCH_DIRECTIONS_4
         base = dict(gain_um_s=tuple(map(tuple, dirs * 200.0)), bias_um_s=(0.0, 0.0),
                     noise_um=0.3, noise_dof=30.0, latency_frames=0, wall_mobility=False,
+                    burst_shape=0.0,
                     aggregation_rate=0.0)
         base.update(overrides)
         return cls(**base)
@@ -390,7 +392,8 @@ class SwarmPhysics:
             on = np.flatnonzero(drive[:, 1] > 0)
             k = np.array([(drive[i, 1] / cfg.vpp_ref) ** 2 * self.response(drive[i, 0])
                           for i in on])
-            v = (k[:, None] * self.gain_px[on]).sum(0) + self.bias_px if len(on) else np.zeros(2)
+            v = (k[:, None] * self.gain_px[on]).sum(0) + k.sum() * self.bias_px if len(on) \
+                else np.zeros(2)
             base = (float(v[0]), float(v[1]))
             if len(self._velocity_cache) < 4096:
                 self._velocity_cache[key] = base

@@ -40,21 +40,36 @@ class GeodesicPlanner:
         """The action for the env's current state."""
         s = env.state
         layout = env.layout
+        x, y = self._predicted_position(env)
         # Fields for the nominal swarm radius (cached per target), not the current one.
         nominal = env.physics_cfg.radius_um / layout.um_per_px
         field = layout.distance_field(env.target, nominal * (1 + self.wall_margin))
-        if not np.isfinite(field[int(round(s.y)), int(round(s.x))]):
+        if not np.isfinite(field[int(round(y)), int(round(x))]):
             field = layout.distance_field(env.target, nominal)
-        aim = self._aim_point(field, s.x, s.y, env)
-        dx, dy = aim[0] - s.x, aim[1] - s.y
-        remaining = math.hypot(env.target[0] - s.x, env.target[1] - s.y)
+        aim = self._aim_point(field, x, y, env)
+        dx, dy = aim[0] - x, aim[1] - y
+        remaining = math.hypot(env.target[0] - x, env.target[1] - y)
         return self._best_action(env, dx, dy, remaining)
+
+    @staticmethod
+    def _predicted_position(env: MicroRobotEnv) -> tuple[float, float]:
+        """Where the commands still in flight (the bench latency) will take the swarm."""
+        s, phys = env.state, env.physics
+        x, y = s.x, s.y
+        for drive in s.pending:
+            vx, vy = phys.drive_velocity_px(drive, s.radius_um)
+            nx, ny = x + vx * phys.dt, y + vy * phys.dt
+            if phys._clearance(nx, ny) < s.radius_um / env.layout.um_per_px:
+                break
+            x, y = nx, ny
+        return x, y
 
     def _aim_point(self, field: np.ndarray, x: float, y: float,
                    env: MicroRobotEnv) -> np.ndarray:
         """Walk downhill on the field for ``lookahead`` px, 8-neighbour steps."""
         h, w = field.shape
-        cx, cy = int(round(x)), int(round(y))
+        cx = min(max(int(round(x)), 0), w - 1)
+        cy = min(max(int(round(y)), 0), h - 1)
         steps = max(1, int(self.lookahead_radii * env.radius_px))
         for _ in range(steps):
             best = field[cy, cx]
