@@ -38,7 +38,6 @@ class GeodesicPlanner:
 
     def act(self, env: MicroRobotEnv) -> int | np.ndarray:
         """The action for the env's current state."""
-        s = env.state
         layout = env.layout
         x, y = self._predicted_position(env)
         # Fields for the nominal swarm radius (cached per target), not the current one.
