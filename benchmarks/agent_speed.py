@@ -79,10 +79,10 @@ def bench_preset(name: str, quick: bool, device: str) -> dict:
     if quick:
         out["update_preset_batch"] = time_updates(agent, 4, 16, 2, 10.0)
     else:
-        out["update_16x64"] = time_updates(agent, 16, 64, 5, 60.0)
+        out["update_16x64"] = time_updates(agent, 16, 64, 3, 30.0)
         if [cfg.batch_size, cfg.batch_length] != [16, 64]:
             out["update_preset_batch"] = time_updates(
-                agent, cfg.batch_size, cfg.batch_length, 5, 60.0)
+                agent, cfg.batch_size, cfg.batch_length, 3, 30.0)
         else:
             out["update_preset_batch"] = out["update_16x64"]
     out["policy_latency_s"] = {"envs_1": time_policy(agent, 1), "envs_16": time_policy(agent, 16)}

@@ -1,0 +1,276 @@
+"""Hand-computed checks of the DreamerV3 building blocks and the Agent API."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from microdreamer.agent import PRESETS, Agent, AgentConfig
+from microdreamer.agent.behavior import PercentileNorm, lambda_return
+from microdreamer.agent.nets import (
+    categorical_kl,
+    free_bits,
+    rms_norm_silu,
+    symexp,
+    symlog,
+    twohot_bins,
+    twohot_encode,
+    twohot_loss,
+    twohot_mean,
+    unimix_logits,
+)
+from microdreamer.agent.optim import LaProp
+
+torch.set_num_threads(2)
+
+
+def test_symlog_symexp_values():
+    x = torch.tensor([0.0, math.e - 1, -(math.e - 1), math.e**2 - 1])
+    assert torch.allclose(symlog(x), torch.tensor([0.0, 1.0, -1.0, 2.0]))
+    y = torch.tensor([-1000.0, -3.5, 0.0, 0.2, 42.0])
+    assert torch.allclose(symexp(symlog(y)), y, rtol=1e-5)
+    assert torch.allclose(symexp(torch.tensor([1.0])), torch.tensor([math.e - 1]))
+
+
+def test_twohot_encode_and_expectation():
+    bins = torch.tensor([-2.0, -1.0, 0.0, 1.0, 2.0])
+    enc = twohot_encode(torch.tensor([0.25, -1.0, 5.0, -7.0, 1.5]), bins)
+    expected = torch.tensor([
+        [0, 0, 0.75, 0.25, 0],
+        [0, 1.0, 0, 0, 0],
+        [0, 0, 0, 0, 1.0],  # clipped to the edge bin
+        [1.0, 0, 0, 0, 0],
+        [0, 0, 0, 0.5, 0.5],
+    ])
+    assert torch.allclose(enc, expected)
+    # the expectation of a two-hot distribution recovers the value (in symexp units)
+    logits = torch.log(enc[:1] + 1e-12)
+    assert torch.allclose(twohot_mean(logits, bins), symexp(torch.tensor([0.25])), atol=1e-5)
+
+
+def test_twohot_head_zero_init_predicts_zero_and_loss():
+    bins = twohot_bins(255)
+    assert bins[127] == 0 and len(bins) == 255
+    logits = torch.zeros(3, 255)
+    assert torch.allclose(twohot_mean(logits, bins), torch.zeros(3), atol=1e-6)
+    # uniform logits: cross-entropy is log(255) whatever the target
+    loss = twohot_loss(logits, torch.tensor([0.0, 3.0, -100.0]), bins)
+    assert torch.allclose(loss, torch.full((3,), math.log(255)), atol=1e-5)
+    # a target that sits on a bin is recovered exactly by that bin's one-hot logits
+    target = symexp(bins[200:201])
+    sharp = torch.full((1, 255), -1e4)
+    sharp[0, 200] = 0.0
+    assert torch.allclose(twohot_mean(sharp, bins), target, rtol=1e-4)
+
+
+def test_unimix():
+    logits = torch.log(torch.tensor([[1.0, 1e-30, 1e-30, 1e-30]]))
+    probs = unimix_logits(logits, 0.01).exp()
+    assert torch.allclose(probs, torch.tensor([[0.9925, 0.0025, 0.0025, 0.0025]]), atol=1e-6)
+    assert torch.allclose(unimix_logits(logits, 0.0).exp(), logits.softmax(-1))
+
+
+def test_kl_value_free_bits_and_balancing():
+    p = torch.tensor([[[0.5, 0.5]]])
+    q = torch.tensor([[[0.25, 0.75]]])
+    kl = categorical_kl(p.log(), q.log())
+    assert torch.allclose(kl, torch.tensor([0.5 * math.log(2) + 0.5 * math.log(2 / 3)]))
+    # free bits: below 1 nat the loss is flat (no gradient), above it is the KL
+    x = torch.tensor([0.5, 2.0], requires_grad=True)
+    y = free_bits(x, 1.0)
+    assert torch.allclose(y, torch.tensor([1.0, 2.0]))
+    y.sum().backward()
+    assert x.grad.tolist() == [0.0, 1.0]
+    # balancing: dyn trains the prior only, rep the posterior only
+    post = torch.randn(2, 3, 4, requires_grad=True)
+    prior = torch.randn(2, 3, 4, requires_grad=True)
+    lp, lq = post.log_softmax(-1), prior.log_softmax(-1)
+    dyn = categorical_kl(lp.detach(), lq).sum()
+    grads = torch.autograd.grad(dyn, [post, prior], allow_unused=True)
+    assert grads[0] is None and grads[1].abs().sum() > 0
+    rep = categorical_kl(lp, lq.detach()).sum()
+    grads = torch.autograd.grad(rep, [post, prior], allow_unused=True)
+    assert grads[0].abs().sum() > 0 and grads[1] is None
+    cfg = AgentConfig.from_preset("tiny")
+    assert cfg.loss_scales["dyn"] == 1.0 and cfg.loss_scales["rep"] == 0.1
+    assert AgentConfig.from_preset("tiny", v1=True).loss_scales["dyn"] == 0.5
+
+
+def test_percentile_normaliser():
+    norm = PercentileNorm(decay=0.99, limit=1.0)
+    norm.update(torch.arange(101.0))  # 5th pct = 5, 95th = 95
+    lo, scale = norm.stats()
+    assert lo.item() == pytest.approx(5.0) and scale.item() == pytest.approx(90.0)
+    norm.update(torch.zeros(50))
+    # debiased EMA: (0.99 * 0.01 * p + 0.01 * 0) / (1 - 0.99 ** 2)
+    corr = 1 - 0.99**2
+    lo, scale = norm.stats()
+    assert lo.item() == pytest.approx(0.99 * 0.01 * 5 / corr, rel=1e-5)
+    assert scale.item() == pytest.approx(0.99 * 0.01 * 90 / corr, rel=1e-5)
+    small = PercentileNorm()
+    small.update(torch.full((10,), 0.3))
+    assert small.stats()[1].item() == 1.0  # floor
+
+
+def test_lambda_return_matches_recursion():
+    g = torch.Generator().manual_seed(0)
+    n, t, lam = 3, 7, 0.95
+    rew = torch.randn(n, t + 1, generator=g)
+    live = 0.99 * (torch.rand(n, t + 1, generator=g) > 0.2).float()
+    val = torch.randn(n, t + 1, generator=g)
+    last = torch.rand(n, t + 1, generator=g) > 0.8
+    for use_last in (False, True):
+        ret = lambda_return(rew, live, val, lam, last if use_last else None).numpy()
+        r, c, v, m = rew.numpy(), live.numpy(), val.numpy(), last.numpy()
+        ref = np.zeros((n, t))
+        for i in range(n):
+            nxt = v[i, t]
+            for k in reversed(range(t)):
+                lk = lam * (1 - m[i, k + 1]) if use_last else lam
+                ref[i, k] = r[i, k + 1] + c[i, k + 1] * ((1 - lk) * v[i, k + 1] + lk * nxt)
+                nxt = ref[i, k]
+        np.testing.assert_allclose(ret, ref, rtol=1e-5, atol=1e-5)
+    # lam = 0: one-step TD targets
+    one = lambda_return(rew, live, val, 0.0)
+    assert torch.allclose(one, rew[:, 1:] + live[:, 1:] * val[:, 1:])
+
+
+def test_fused_rms_norm_silu_matches_autograd():
+    x = torch.randn(5, 7, 6, dtype=torch.float64, requires_grad=True)
+    w = torch.rand(6, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda a, b: rms_norm_silu(a, b, 1e-4), (x, w))
+    ref = torch.nn.functional.silu(torch.nn.functional.rms_norm(x, (6,), w, 1e-4))
+    assert torch.allclose(rms_norm_silu(x, w), ref)
+
+
+def test_laprop_first_step_and_agc():
+    p = torch.nn.Parameter(torch.tensor([1.0, -2.0, 3.0]))
+    opt = LaProp([p], lr=0.1, eps=1e-20, agc=0.0, warmup=0)
+    p.grad = torch.tensor([0.5, -4.0, 0.0])
+    opt.step()
+    # first step: nu_hat = g^2, so the update is lr * sign(g)
+    assert torch.allclose(p.detach(), torch.tensor([0.9, -1.9, 3.0]))
+    # adaptive clipping scales the gradient to agc * |p| before normalisation
+    q = torch.nn.Parameter(torch.tensor([3.0, 4.0]))  # |q| = 5
+    opt = LaProp([q], lr=1.0, agc=0.3, warmup=0)
+    q.grad = torch.tensor([30.0, 40.0])  # |g| = 50 > 0.3 * 5
+    opt.step()
+    assert torch.allclose(q.grad, torch.tensor([0.9, 1.2]))
+    # warm-up: the learning rate ramps linearly
+    r = torch.nn.Parameter(torch.zeros(1))
+    opt = LaProp([r], lr=1.0, agc=0.0, warmup=4)
+    r.grad = torch.ones(1)
+    opt.step()
+    assert r.item() == pytest.approx(-0.25)
+
+
+# ----------------------------------------------------------------------------- Agent API
+SMALL = dict(deter=64, hidden=32, units=32, cnn_depth=4, classes=4, stoch=4, blocks=2,
+             warmup=0)
+
+
+def _spaces(discrete: bool):
+    obs = gym.spaces.Dict({
+        "image": gym.spaces.Box(0, 255, (16, 16, 3), np.uint8),
+        "agent_xy": gym.spaces.Box(0, 1, (2,), np.float32),
+        "count": gym.spaces.Discrete(7),  # not usable: ignored
+    })
+    act = gym.spaces.Discrete(3) if discrete else gym.spaces.Box(
+        np.array([0.0, -2.0], np.float32), np.array([1.0, 2.0], np.float32))
+    return obs, act
+
+
+def _batch(obs_space, act_space, b=3, t=6, seed=0):
+    rng = np.random.default_rng(seed)
+    batch = {"image": rng.integers(0, 256, (b, t, 16, 16, 3), dtype=np.uint8),
+             "agent_xy": rng.random((b, t, 2), dtype=np.float32),
+             "count": rng.integers(0, 7, (b, t)),
+             "reward": rng.normal(size=(b, t)).astype(np.float32),
+             "is_first": np.zeros((b, t), bool), "is_terminal": np.zeros((b, t), bool)}
+    batch["is_first"][:, 0] = True
+    batch["is_first"][0, 3] = True
+    batch["is_terminal"][0, 2] = True
+    batch["action"] = np.stack([np.stack([act_space.sample() for _ in range(t)])
+                                for _ in range(b)])
+    return batch
+
+
+@pytest.mark.parametrize("discrete", [True, False])
+def test_agent_policy_train_roundtrip(discrete):
+    torch.manual_seed(0)
+    obs_space, act_space = _spaces(discrete)
+    cfg = AgentConfig.from_preset("tiny", **SMALL)
+    agent = Agent(obs_space, act_space, cfg)
+    assert agent.wm.encoder.img_keys == ["image"] and agent.wm.encoder.vec_keys == ["agent_xy"]
+    n = 5
+    obs = {k: np.stack([obs_space[k].sample() for _ in range(n)]) for k in obs_space}
+    state = agent.initial_state(n)
+    for i in range(3):
+        action, state = agent.policy(obs, state, np.full(n, i == 0))
+        if discrete:
+            assert action.shape == (n,) and action.dtype == np.int64
+            assert ((action >= 0) & (action < 3)).all()
+        else:
+            assert action.shape == (n, 2) and action.dtype == np.float32
+            assert (action >= act_space.low).all() and (action <= act_space.high).all()
+    batch = _batch(obs_space, act_space)
+    metrics = agent.train(batch)
+    for key in ("rec", "rew", "con", "dyn", "rep", "policy", "value", "repval"):
+        assert np.isfinite(metrics[f"loss/{key}"])
+    assert agent.step == 1
+    # checkpoint round trip restores weights, optimiser, normaliser and step
+    sd = agent.state_dict()
+    other = Agent(obs_space, act_space, cfg)
+    other.load_state_dict(sd)
+    assert other.step == 1
+    assert torch.equal(other.retnorm.corr, agent.retnorm.corr)
+    for (k, a), b in zip(agent.slow_critic.items(), other.slow_critic.values(), strict=True):
+        assert torch.equal(a, b), k
+    torch.manual_seed(1)
+    m1 = agent.train(batch)
+    torch.manual_seed(1)
+    m2 = other.train(batch)
+    assert m1["loss/total"] == pytest.approx(m2["loss/total"], rel=1e-5)
+    counts = agent.num_params()
+    assert counts["total"] == counts["world_model"] + counts["actor"] + counts["critic"]
+
+
+def test_agent_v1_and_backprop_variants():
+    obs_space, act_space = _spaces(False)
+    batch = _batch(obs_space, act_space)
+    for over in (dict(v1=True), dict(backprop_dynamics=True)):
+        agent = Agent(obs_space, act_space, AgentConfig.from_preset("tiny", **SMALL, **over))
+        metrics = agent.train(batch)
+        assert np.isfinite(metrics["loss/total"]), over
+    assert list(Agent(obs_space, act_space, AgentConfig.from_preset(
+        "tiny", **SMALL, v1=True)).opts) == ["wm", "actor", "critic"]
+
+
+def test_agent_nonfinite_loss_is_named():
+    obs_space, act_space = _spaces(True)
+    agent = Agent(obs_space, act_space, AgentConfig.from_preset("tiny", **SMALL))
+    batch = _batch(obs_space, act_space)
+    batch["reward"][1, 2] = np.nan
+    with pytest.raises(RuntimeError, match="rew"):
+        agent.train(batch)
+
+
+def test_config_errors_and_presets():
+    assert set(PRESETS) == {"tiny", "small", "medium", "large", "lab"}
+    with pytest.raises(ValueError, match="unknown agent preset"):
+        AgentConfig.from_preset("huge")
+    with pytest.raises(ValueError, match="unknown agent config key"):
+        AgentConfig.from_preset("tiny", detr=3)
+    obs_space, act_space = _spaces(True)
+    with pytest.raises(ValueError, match="encoder key"):
+        Agent(obs_space, act_space, AgentConfig.from_preset("tiny", **SMALL,
+                                                            encoder_keys=("count",)))
+    img_only = Agent(obs_space, act_space, AgentConfig.from_preset(
+        "tiny", **SMALL, encoder_keys=("image",), decoder_keys=("image",)))
+    assert img_only.obs_keys == ["image"]
+    with pytest.raises(KeyError, match="lacks"):
+        img_only.train({"image": np.zeros((1, 2, 16, 16, 3), np.uint8)})
