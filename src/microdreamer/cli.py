@@ -262,7 +262,13 @@ def main(argv: list[str] | None = None) -> int:
         from microdreamer.vision.cli import segment_main, track_main
 
         return int((segment_main if argv[0] == "segment" else track_main)(argv[1:]) or 0)
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    # key=value overrides may also follow options (train Maze-v0 --name x steps=10).
+    if extra:
+        if not hasattr(args, "overrides") or any("=" not in e for e in extra):
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
+        args.overrides.extend(extra)
     return int(args.func(args) or 0)
 
 

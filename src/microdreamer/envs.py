@@ -56,7 +56,8 @@ class MicroRobotEnv(gym.Env):
         layout: a :class:`Layout`, a generator name (``maze``, ``vascular``, ``racetrack``,
             ``aneurysm``, ``channel``) or a mask path (PNG/NPY/NPZ).
         layout_kwargs: keyword arguments of the generator or of ``from_mask``.
-        physics: :class:`PhysicsConfig` or dict of its fields (bench-calibrated default).
+        physics: :class:`PhysicsConfig`, dict of its fields, or a preset name: ``bench``
+            (the calibrated default) or ``lab_sim`` (the lab's kinematic simulator).
         reward: :class:`RewardConfig` or dict.
         flow_speed_um_s, flow_pulse_amplitude, flow_pulse_hz: flow (needs inlet/outlet).
         randomize: domain randomisation per episode (True for the default spreads).
@@ -77,7 +78,7 @@ class MicroRobotEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
 
     def __init__(self, layout: Layout | str = "maze", layout_kwargs: dict | None = None,
-                 physics: PhysicsConfig | dict | None = None,
+                 physics: PhysicsConfig | dict | str | None = None,
                  reward: RewardConfig | dict | None = None,
                  flow_speed_um_s: float | None = None,
                  flow_pulse_amplitude: float | None = None,
@@ -91,6 +92,10 @@ class MicroRobotEnv(gym.Env):
                  terminate_on_collision: bool = False, obs_size: int = 64,
                  render_mode: str | None = "rgb_array") -> None:
         super().__init__()
+        if physics == "lab_sim":
+            physics = PhysicsConfig.lab_sim()
+        elif physics == "bench":
+            physics = PhysicsConfig()
         self.physics_cfg = _build(PhysicsConfig, physics, "physics")
         flow_updates = {k: v for k, v in (("flow_speed_um_s", flow_speed_um_s),
                                           ("flow_pulse_amplitude", flow_pulse_amplitude),

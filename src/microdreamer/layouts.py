@@ -328,7 +328,7 @@ def _edge_ports(mask: np.ndarray, side: str) -> np.ndarray:
 
 
 def maze(cells: int | tuple[int, int] = 4, corridor_um: float = 80.0, wall_um: float = 20.0,
-         um_per_px: float = 2.0, seed: int = 0) -> Layout:
+         um_per_px: float = 2.0, fixed_target: bool = False, seed: int = 0) -> Layout:
     """A perfect maze (one path between any two cells) by randomised depth-first search.
 
     Args:
@@ -337,9 +337,10 @@ def maze(cells: int | tuple[int, int] = 4, corridor_um: float = 80.0, wall_um: f
         um_per_px: scale of the mask.
         seed: maze seed.
 
-    The start is the centre of the top-left cell, the target the centre of the
-    bottom-right cell (the longest-known corner pair); every cell centre is also listed
-    in ``starts`` after the first, so random-start training can use them.
+    Every cell centre is both a start and a target: the environment draws a start and a
+    different target cell per episode, so a policy must read where the target is.
+    ``fixed_target=True`` keeps only the bottom-right cell as the target (the corner
+    farthest from the top-left start, as in the lab's maze).
     """
     cols, rows = (cells, cells) if isinstance(cells, int) else cells
     if cols < 1 or rows < 1:
@@ -379,7 +380,8 @@ def maze(cells: int | tuple[int, int] = 4, corridor_um: float = 80.0, wall_um: f
         stack.append((nr, nc))
     centres = np.array([[wall + c * pitch + (cor - 1) / 2, wall + r * pitch + (cor - 1) / 2]
                         for r in range(rows) for c in range(cols)], dtype=np.float32)
-    return Layout(mask, um_per_px, starts=centres, targets=centres[-1:], name=f"maze{cols}x{rows}")
+    targets = centres[-1:] if fixed_target else centres
+    return Layout(mask, um_per_px, starts=centres, targets=targets, name=f"maze{cols}x{rows}")
 
 
 def vascular(depth: int = 3, root_width_um: float = 80.0, narrowing: float = 0.794,

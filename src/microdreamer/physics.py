@@ -65,9 +65,9 @@ BENCH_UM_PER_PX = 2.0
 # Fitted by benchmarks/calibration.py to the lab's two bench runs (vascular chip at
 # BENCH_UM_PER_PX, 33 fps): drift velocity per PZT (um/s) at the reference drive, and
 # the common bias.
-BENCH_GAIN_UM_S = np.array([[156.1, 776.2], [560.0, -121.1], [-362.2, -59.5], [60.6, -320.7],
-                            [376.0, 264.3], [-382.5, 542.2], [191.3, -319.9], [-578.7, -744.3]])
-BENCH_BIAS_UM_S = np.array([-44.7, 123.3])
+BENCH_GAIN_UM_S = np.array([[148.7, 774.2], [509.1, -110.7], [-320.2, -67.9], [82.9, -324.5],
+                            [368.7, 259.4], [-377.5, 545.9], [190.9, -314.5], [-584.3, -745.4]])
+BENCH_BIAS_UM_S = np.array([-40.6, 125.3])
 
 
 @dataclass
@@ -96,10 +96,10 @@ class PhysicsConfig:
     radius_max_um: float = 30.0
     shrink_on_collision: float = 0.97
     aggregation_rate: float = 0.01    # relative radius growth per second by aggregation
-    noise_um: float = 0.425           # scale of the per-frame Student-t random displacement
-    noise_dof: float = 1.0            # degrees of freedom (heavy tail)
+    noise_um: float = 0.297           # scale of the per-frame Student-t random displacement
+    noise_dof: float = 0.88           # degrees of freedom (heavy tail)
     noise_clip_um: float = 60.0       # no single frame jumps farther than this
-    burst_shape: float = 0.59         # Gamma shape k of the per-frame push factor (0: steady)
+    burst_shape: float = 0.7          # Gamma shape k of the per-frame push factor (0: steady)
     latency_frames: int = 5
     wall_mobility: bool = True
     contact_um: float = 1.0           # gap below which the swarm is on the wall
@@ -483,20 +483,12 @@ class SwarmPhysics:
             par = faxen_parallel(gap)
             nor = brenner_normal(gap) if vn < 0 else par  # leaving the wall is not hindered
             vx, vy = tx * par + vn * nor * nx, ty * par + vn * nor * ny
-        dx, dy = vx * self.dt + ex, vy * self.dt + ey
-        state.collided = False
-        if not self._try(state, dx, dy, radius_px) and not self._try(state, dx / 2, dy / 2,
-                                                                       radius_px):
-            # Blocked: slide along the wall with the tangential part of the move.
-            state.collided = True
-            mx, my = self._normal(state.x + dx, state.y + dy)
-            if not (mx or my):
-                mx, my = nx, ny
-            dn = dx * mx + dy * my
-            if dn < 0:
-                dx, dy = dx - dn * mx, dy - dn * my
-            if not self._try(state, dx, dy, radius_px):
-                self._try(state, dx / 2, dy / 2, radius_px)
+        # Algorithm 2 judges the commanded move (drive and flow): try it, retry at half
+        # amplitude, else it is a collision and the swarm slides. Random motion is applied
+        # after it the same way, but a random jump into a wall is not the agent's collision.
+        state.collided = not self._move(state, vx * self.dt, vy * self.dt, radius_px, nx, ny)
+        self._move(state, ex, ey, radius_px, nx, ny)
+        if state.collided:
             state.radius_um = max(state.radius_um * cfg.shrink_on_collision, 0.0)
         elif cfg.aggregation_rate:
             state.radius_um = min(state.radius_um * (1 + cfg.aggregation_rate * self.dt),
@@ -507,6 +499,24 @@ class SwarmPhysics:
         state.wall_normal = self._normal(state.x, state.y) if state.on_wall else (0.0, 0.0)
         state.t += self.dt
         return state
+
+    def _move(self, state: SwarmState, dx: float, dy: float, radius_px: float, nx: float,
+              ny: float) -> bool:
+        """Try a move, then half of it; if both are blocked slide along the wall.
+
+        Returns False when the move was blocked (it slid or stayed).
+        """
+        if self._try(state, dx, dy, radius_px) or self._try(state, dx / 2, dy / 2, radius_px):
+            return True
+        mx, my = self._normal(state.x + dx, state.y + dy)
+        if not (mx or my):
+            mx, my = nx, ny
+        dn = dx * mx + dy * my
+        if dn < 0:  # drop the component into the wall: slide along it
+            dx, dy = dx - dn * mx, dy - dn * my
+        if not self._try(state, dx, dy, radius_px):
+            self._try(state, dx / 2, dy / 2, radius_px)
+        return False
 
     def _try(self, state: SwarmState, dx: float, dy: float, radius_px: float) -> bool:
         # Check points along the move no farther apart than half a radius, so that a long
