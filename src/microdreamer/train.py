@@ -99,7 +99,7 @@ class SlowEnv(gym.Wrapper):
         return self.env.step(action)
 
 
-def make_env(cfg: TrainConfig, seed_offset: int = 0) -> gym.Env:
+def make_env(cfg: TrainConfig) -> gym.Env:
     """One environment of the run (slowed down when ``env_delay_s`` is set)."""
     import microdreamer  # noqa: F401  (registers the ids)
 
@@ -110,8 +110,11 @@ def make_env(cfg: TrainConfig, seed_offset: int = 0) -> gym.Env:
 
 
 def make_vector_env(cfg: TrainConfig) -> gym.vector.VectorEnv:
-    """``num_envs`` copies in a Gymnasium SyncVectorEnv (next-step autoreset)."""
-    return gym.vector.SyncVectorEnv([lambda i=i: make_env(cfg, i) for i in range(cfg.num_envs)],
+    """``num_envs`` copies in a Gymnasium SyncVectorEnv (next-step autoreset).
+
+    The copies differ by seed: ``venv.reset(seed=s)`` seeds copy i with ``s + i``.
+    """
+    return gym.vector.SyncVectorEnv([lambda: make_env(cfg) for _ in range(cfg.num_envs)],
                                     autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
 
 
