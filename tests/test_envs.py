@@ -18,7 +18,7 @@ def test_gymnasium_checker(env_id):
     check_env(env.unwrapped, skip_render_check=True)
 
 
-@pytest.mark.parametrize("env_id", IDS[:2])
+@pytest.mark.parametrize("env_id", IDS)
 def test_sb3_checker(env_id):
     sb3 = pytest.importorskip("stable_baselines3.common.env_checker")
     sb3.check_env(gym.make(env_id).unwrapped, warn=False)
