@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import subprocess
 import sys
@@ -26,6 +25,11 @@ import numpy as np
 import torch
 
 from microdreamer.agent import Agent, AgentConfig
+
+try:
+    from common import machine
+except ImportError:  # run as a module from the project root
+    from benchmarks.common import machine
 
 ROOT = Path(__file__).resolve().parent
 SHEEPRL_VENV = Path("/tmp/sheeprl-venv")
@@ -178,20 +182,6 @@ def sheeprl_bench(b: int, t: int, updates: int, threads: int, size: str) -> dict
                 "log": log + [run.stdout[-2000:], run.stderr[-6000:]]}
     except (subprocess.SubprocessError, OSError) as err:
         return {"ok": False, "reason": f"{type(err).__name__}: {err}", "log": log}
-
-
-def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    return {"cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-            "gpu": gpu, "platform": platform.platform()}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import shutil
 import sys
 import tempfile
@@ -35,6 +33,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 from microdreamer.replay import Replay  # noqa: E402
+
+try:
+    from common import machine
+except ImportError:  # run as a module from the project root
+    from benchmarks.common import machine
 
 RESULTS = ROOT / "benchmarks" / "results"
 ENVS = 4
@@ -78,22 +81,6 @@ def time_sample(replay: Replay, n: int, **kw) -> float:
     for _ in range(n):
         replay.sample(16, 64, **kw)
     return n / (time.perf_counter() - t0)
-
-
-def machine() -> dict:
-    import matplotlib
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "threads": os.cpu_count(), "python": platform.python_version(),
-            "platform": platform.platform(), "gpu": None,
-            "packages": {"numpy": np.__version__, "matplotlib": matplotlib.__version__}}
 
 
 def plot(result: dict, path: Path) -> None:
