@@ -119,9 +119,7 @@ def run_parallel(trainer: Any, progress: Any | None = None, sync_every: int = 10
                 rate = (trainer.env_steps - steps0) / max(time.time() - t0, 1e-9)
                 trainer.log_progress({**metrics, **waits, "ratio_target": controller.target},
                                      rate, progress)
-            if trainer.env_steps // cfg.checkpoint_every > getattr(trainer, "_last_ckpt", 0):
-                trainer._last_ckpt = trainer.env_steps // cfg.checkpoint_every
-                trainer.save()
+            trainer.maybe_checkpoint()
             with weights_lock:
                 result = trainer.maybe_evaluate()
             if result is not None:

@@ -180,6 +180,8 @@ class Trainer:
         self.best_success = -1.0
         self.history: list[dict[str, float]] = []
         self.started = time.time()
+        self._last_eval = -1  # index of the last eval_every period evaluated
+        self._last_ckpt = 0   # index of the last checkpoint_every period saved
         if resume:
             self._resume()
         else:
@@ -253,7 +255,7 @@ class Trainer:
     def maybe_evaluate(self, force: bool = False) -> dict[str, float] | None:
         """Evaluate (and checkpoint) every ``eval_every`` env steps."""
         cfg = self.cfg
-        due = self.env_steps // cfg.eval_every > getattr(self, "_last_eval", -1)
+        due = self.env_steps // cfg.eval_every > self._last_eval
         if not (due or force) or self.env_steps < cfg.prefill:
             return None
         self._last_eval = self.env_steps // cfg.eval_every
@@ -270,6 +272,13 @@ class Trainer:
         self.save(score=success)
         plot_curves(self.run.metrics_path, self.run.plots_dir / "curves.png")
         return result
+
+    def maybe_checkpoint(self) -> None:
+        """Save a checkpoint once per ``checkpoint_every`` env steps."""
+        period = self.env_steps // self.cfg.checkpoint_every
+        if period > self._last_ckpt:
+            self._last_ckpt = period
+            self.save()
 
     def achieved_ratio(self) -> float:
         """Replayed steps trained per env step since training began (after prefill)."""
@@ -332,8 +341,7 @@ class Trainer:
                 last_log = self.env_steps
                 rate = (self.env_steps - steps0) / max(time.time() - t0, 1e-9)
                 self.log_progress(metrics, rate, progress)
-            if self.env_steps % cfg.checkpoint_every < n:
-                self.save()
+            self.maybe_checkpoint()
             self.maybe_evaluate()
         self.collector.close()
         return self.finish()
