@@ -41,6 +41,8 @@ Definitions (see :func:`motion_statistics` and :func:`relative_errors`):
 
 from __future__ import annotations
 
+import csv
+import itertools
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -115,8 +117,6 @@ def load_logs(log_dir: str | Path, max_rows: int | None = None) -> BenchLog:
     ``max_rows`` keeps the first rows of each file (a quick subset). Raises
     ``FileNotFoundError`` with the fix when the folder or its logs are missing.
     """
-    import pandas as pd
-
     log_dir = Path(log_dir)
     if not log_dir.is_dir():
         raise FileNotFoundError(f"bench-log folder '{log_dir}' does not exist: pass --logs DIR "
@@ -127,27 +127,40 @@ def load_logs(log_dir: str | Path, max_rows: int | None = None) -> BenchLog:
     need = ["state", "agent_location_x", "agent_location_y", "piezo", "vpp", "frequency"]
     parts = []
     for f in files:
-        df = pd.read_csv(f)
-        missing = [c for c in need if c not in df.columns]
+        table = _read_columns(f, max_rows)
+        missing = [c for c in need if c not in table]
         if missing:
             raise ValueError(f"bench log '{f}' lacks column(s) {missing}")
-        if max_rows is not None:
-            df = df.iloc[:max_rows]
-        start = episode_starts(df["state"].to_numpy())
-        parts.append((df, start))
+        parts.append((table, episode_starts(table["state"])))
     cat = np.concatenate
     return BenchLog(
-        x=cat([d["agent_location_x"].to_numpy(np.int64) for d, _ in parts]),
-        y=cat([d["agent_location_y"].to_numpy(np.int64) for d, _ in parts]),
-        piezo=cat([d["piezo"].to_numpy(np.int64) for d, _ in parts]),
-        vpp=cat([d["vpp"].to_numpy(np.float64) for d, _ in parts]),
-        freq=cat([d["frequency"].to_numpy(np.float64) for d, _ in parts]),
+        x=cat([t["agent_location_x"].astype(np.int64) for t, _ in parts]),
+        y=cat([t["agent_location_y"].astype(np.int64) for t, _ in parts]),
+        piezo=cat([t["piezo"].astype(np.int64) for t, _ in parts]),
+        vpp=cat([t["vpp"] for t, _ in parts]),
+        freq=cat([t["frequency"] for t, _ in parts]),
         start=cat([s for _, s in parts]),
-        radius_px=(cat([np.sqrt(np.clip(d["blue_area"].to_numpy(np.float64), 1, None) / np.pi)
-                        for d, _ in parts])
-                   if all("blue_area" in d.columns for d, _ in parts) else None),
+        radius_px=(cat([np.sqrt(np.clip(t["blue_area"], 1, None) / np.pi) for t, _ in parts])
+                   if all("blue_area" in t for t, _ in parts) else None),
         files=tuple(f.name for f in files),
     )
+
+
+def _read_columns(path: Path, max_rows: int | None) -> dict[str, np.ndarray]:
+    """The numeric columns of one CSV log as float arrays (non-numeric columns are skipped)."""
+    with open(path, newline="") as fh:
+        reader = csv.reader(fh)
+        header = next(reader, None)
+        if header is None:
+            raise ValueError(f"bench log '{path}' is empty: expected a CSV header row")
+        rows = list(itertools.islice(reader, max_rows))
+    table = {}
+    for i, name in enumerate(header):
+        try:
+            table[name] = np.array([float(r[i]) for r in rows], dtype=np.float64)
+        except (ValueError, IndexError):
+            continue  # text columns (terminated, truncated, ...) are not needed here
+    return table
 
 
 def load_chip(log_dir: str | Path) -> Layout:
