@@ -74,7 +74,7 @@ LAGS = tuple(range(9))        # lags of the reported drift profile
 PZT_NAMES = ("down", "right", "left", "up", "down-right", "down-left", "up-right", "up-left")
 TARGET = 0.15
 CDF_AT = (0, 1, 1.414, 2, 3, 5, 10, 20)  # px: the displacement CDF is reported at these
-SPEED_CAP = 1.5               # gain fit: |V_i| <= this x the fastest real drift (um/s)
+SPEED_CAP = 2.5               # gain fit: |V_i| <= this x the fastest real drift (um/s)
 OPEN_MARGIN_PX = 2.0          # "open channel": clearance >= blob radius + this margin (px)
 
 

@@ -250,6 +250,20 @@ def test_agent_v1_and_backprop_variants():
         "tiny", **SMALL, v1=True)).opts) == ["wm", "actor", "critic"]
 
 
+def test_separate_actor_critic_rate_moves_only_the_policy_slower():
+    obs_space, act_space = _spaces(True)
+    batch = _batch(obs_space, act_space)
+    agent = Agent(obs_space, act_space, AgentConfig.from_preset(
+        "tiny", **{**SMALL, "lr": 1e-3, "ac_lr": 0.0, "warmup": 0}))
+    groups = agent.opts["all"].param_groups
+    assert [g["lr"] for g in groups] == [1e-3, 0.0]
+    actor = [p.detach().clone() for p in agent.actor.parameters()]
+    wm = [p.detach().clone() for p in agent.wm.parameters()]
+    agent.train(batch)
+    assert all(torch.equal(a, p) for a, p in zip(actor, agent.actor.parameters(), strict=True))
+    assert any(not torch.equal(a, p) for a, p in zip(wm, agent.wm.parameters(), strict=True))
+
+
 def test_agent_nonfinite_loss_is_named():
     obs_space, act_space = _spaces(True)
     agent = Agent(obs_space, act_space, AgentConfig.from_preset("tiny", **SMALL))

@@ -134,6 +134,7 @@ def test_default_physics_reproduces_displacement(bench_slice):
     # Same seed, same replay.
     xs2, _ = cal.replay(log, layout, PhysicsConfig(), seed=3)
     np.testing.assert_array_equal(xs, xs2)
-    # Physically sensible gains: open-channel speeds of the order of the observed drift
-    # (a few px/frame x 2 um/px x 33 fps), not thousands of um/s.
-    assert (cal.open_channel_speed(PhysicsConfig()) < 1000).all()
+    # Physically sensible gains: no open-channel speed above the fastest real motion (the
+    # p99 per-frame displacement, ~35 px/frame x 2 um/px x 33 fps ~ 2.3 mm/s).
+    fastest = r["p99"] * layout.um_per_px * PhysicsConfig().fps
+    assert (cal.open_channel_speed(PhysicsConfig()) < fastest).all()

@@ -65,9 +65,10 @@ BENCH_UM_PER_PX = 2.0
 # Fitted by benchmarks/calibration.py to the lab's two bench runs (vascular chip at
 # BENCH_UM_PER_PX, 33 fps): drift velocity per PZT (um/s) at the reference drive, and
 # the common bias.
-BENCH_GAIN_UM_S = np.array([[148.7, 774.2], [509.1, -110.7], [-320.2, -67.9], [82.9, -324.5],
-                            [368.7, 259.4], [-377.5, 545.9], [190.9, -314.5], [-584.3, -745.4]])
-BENCH_BIAS_UM_S = np.array([-40.6, 125.3])
+BENCH_GAIN_UM_S = np.array([[254.9, 1322.9], [599.3, -164.5], [-276.8, -131.8],
+                            [153.9, -410.3], [441.0, 189.1], [-513.9, 854.3],
+                            [257.5, -378.9], [-893.5, -1254.6]])
+BENCH_BIAS_UM_S = np.array([-104.7, 183.3])
 
 
 @dataclass
@@ -97,7 +98,7 @@ class PhysicsConfig:
     shrink_on_collision: float = 0.97
     aggregation_rate: float = 0.01    # relative radius growth per second by aggregation
     noise_um: float = 0.297           # scale of the per-frame Student-t random displacement
-    noise_dof: float = 0.88           # degrees of freedom (heavy tail)
+    noise_dof: float = 1.0            # degrees of freedom (heavy tail)
     noise_clip_um: float = 60.0       # no single frame jumps farther than this
     burst_shape: float = 0.7          # Gamma shape k of the per-frame push factor (0: steady)
     latency_frames: int = 5

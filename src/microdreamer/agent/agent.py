@@ -98,9 +98,15 @@ class Agent:
     def _make_optimizers(self) -> None:
         cfg = self.cfg
         if cfg.optimizer == "laprop":
-            params = list(self.wm.parameters()) + list(self.actor.parameters()) + list(
-                self.critic.parameters())
-            self.opts = {"all": LaProp(params, cfg.lr, (cfg.beta1, cfg.beta2), cfg.eps,
+            # One optimiser; with ac_lr set, the actor and critic form a second group so
+            # the policy can move slower than the world model learns.
+            ac = list(self.actor.parameters()) + list(self.critic.parameters())
+            groups = [{"params": list(self.wm.parameters())}]
+            if cfg.ac_lr is None:
+                groups[0]["params"] += ac
+            else:
+                groups.append({"params": ac, "lr": cfg.ac_lr})
+            self.opts = {"all": LaProp(groups, cfg.lr, (cfg.beta1, cfg.beta2), cfg.eps,
                                        cfg.agc, warmup=cfg.warmup)}
         else:  # v1: Adam with per-module learning rates and global-norm clipping
             self.opts = {

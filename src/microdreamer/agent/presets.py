@@ -100,6 +100,7 @@ class AgentConfig:
     # --- optimisation
     optimizer: str = "laprop"  # "laprop" (one optimiser) or "adam" (v1: per-module)
     lr: float = 4e-5
+    ac_lr: float | None = None  # LaProp: actor and critic rate when it differs from lr
     eps: float = 1e-20
     beta1: float = 0.9
     beta2: float = 0.999

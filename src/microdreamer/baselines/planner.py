@@ -119,8 +119,18 @@ class GeodesicPlanner:
                   for a in range(env.action_space.n)]
         vmax = max(math.hypot(vx, vy) for vx, vy in drifts)
         speed = min(desired, vmax)
-        # The action whose calibrated drift is closest to the desired velocity.
-        errors = [math.hypot(vx - ux * speed, vy - uy * speed) for vx, vy in drifts]
+        # The action whose calibrated drift is closest to the desired velocity, among those
+        # whose move over the next step keeps clear of the walls (the fast PZTs cross much
+        # of a corridor in one step, so aiming alone overshoots into the walls).
+        x, y = self._predicted_position(env)
+        reach = phys.dt * env.frame_skip
+        free_r = radius / env.layout.um_per_px
+        errors = np.array([math.hypot(vx - ux * speed, vy - uy * speed) for vx, vy in drifts])
+        blocked = np.array([min(phys._clearance(x + vx * reach * k / 4, y + vy * reach * k / 4)
+                                for k in range(1, 5)) < free_r for vx, vy in drifts])
+        moving = np.array([math.hypot(vx, vy) > 1e-9 for vx, vy in drifts])
+        if (moving & ~blocked).any():  # else (a tight spot) keep the plain best
+            errors = np.where(blocked, np.inf, errors)
         return int(np.argmin(errors))
 
 

@@ -1,9 +1,10 @@
 # The default run of `microdreamer train` (and `make run`): the tiny DreamerV3 on a 2x2
-# maze with the calibrated bench physics, sized for a 2-core CPU (about 10 minutes).
-# The world model here encodes and decodes the position vectors (agent_xy, target_xy),
-# which fix the state on a fixed layout and cost a quarter of an image model's update
-# (0.28 s against 0.9 s at 16x32 on the dev CPU). For the lab's image-only agent, set
-# agent.encoder_keys=[image] agent.decoder_keys=[image].
+# maze with the calibrated bench physics, sized for a 2-core CPU (about 10-15 minutes;
+# it stops early once a greedy evaluation reaches 90% success).
+# The world model encodes and decodes the position vectors (agent_xy, target_xy), which
+# fix the state on a fixed layout and cost a quarter of an image model's update. For the
+# lab's image-only agent, set agent.encoder_keys=[image] agent.decoder_keys=[image] and
+# drop the rec scale below.
 # Every key is a TrainConfig field; override with key=value.
 env: microdreamer/Maze-v0
 env_kwargs:
@@ -13,14 +14,23 @@ preset: tiny
 agent:
   encoder_keys: [agent_xy, target_xy]
   decoder_keys: [agent_xy, target_xy]
-  lr: 3.0e-4      # DreamerV3's 4e-5 with 1000 warm-up updates is tuned for far longer runs
+  # Positions are fractions of the chip; a 1 px error is ~0.01, whose squared error is far
+  # below the KL terms, so at scale 1 the model drops the position detail that walls and
+  # rewards depend on. Scale 100 keeps it (only vectors are decoded here).
+  loss_scales: {rec: 100.0}
+  # DreamerV3's 4e-5 with 1000 warm-up updates is tuned for ~1M updates; this run has ~1k.
+  # The world model learns fast (1e-3) while the actor and critic move slowly (3e-5), so
+  # the policy keeps exploring until imagined rewards are right instead of committing to
+  # the model's early errors (wall pushing, then standing still).
+  lr: 1.0e-3
+  ac_lr: 3.0e-5
   warmup: 0
-num_envs: 4
-total_steps: 10000
-train_ratio: 64
-prefill: 1000
+num_envs: 8
+total_steps: 16000
+train_ratio: 128
+prefill: 4000
 eval_every: 2000
 eval_episodes: 20
-log_every: 500
+log_every: 1000
 checkpoint_every: 2000
 target_success: 0.9
