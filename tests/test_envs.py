@@ -113,3 +113,17 @@ def test_planner_solves_every_layout(env_id):
     env = gym.make(env_id).unwrapped
     result = run_planner(env, episodes=40, seed=100)
     assert result["success_rate"] >= 0.95, result
+
+
+def test_render_draws_the_path():
+    env = MicroRobotEnv(layout="channel")
+    env.reset(seed=0, options={"start": (40, env.layout.shape[0] / 2)})
+    first = env.render()
+    assert first.shape == (256, 256, 3) and first.dtype == np.uint8
+    for _ in range(15):
+        env.step(2)  # push right along the channel
+    frame = env.render()
+    green = (frame[..., 1] > 100) & (frame[..., 0] < 60) & (frame[..., 2] < 60)
+    assert green.sum() >= 10  # the trail from the start to the robot
+    obs_view = np.repeat(np.repeat(env._obs()["image"], 4, 0), 4, 1)
+    assert not np.array_equal(frame, obs_view)

@@ -22,6 +22,7 @@ import math
 from dataclasses import asdict, fields
 from typing import Any
 
+import cv2
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
@@ -152,6 +153,7 @@ class MicroRobotEnv(gym.Env):
         self._image = np.zeros((obs_size, obs_size, 3), np.uint8)
         self.state = None
         self.target = np.zeros(2)
+        self._trail: list[tuple[float, float]] = []
 
     # ------------------------------------------------------------------ set-up
     @staticmethod
@@ -237,6 +239,7 @@ class MicroRobotEnv(gym.Env):
                        if self.reward_cfg.distance == "geodesic" else None)
         self.steps = 0
         self._dist = self._distance()
+        self._trail = [(self.state.x, self.state.y)]
         return self._obs(), self._info(False)
 
     def _reachable(self) -> np.ndarray:
@@ -297,6 +300,7 @@ class MicroRobotEnv(gym.Env):
             vx, vy = self.physics.drive_velocity_px(drive, s.radius_um)
             pushing = vx * s.wall_normal[0] + vy * s.wall_normal[1] < 0
         self.steps += 1
+        self._trail.append((s.x, s.y))
         self.radius_px = s.radius_um / self.layout.um_per_px
         reached = math.hypot(s.x - self.target[0], s.y - self.target[1]) <= self.target_radius_px
         too_small = s.radius_um < self.physics.cfg.radius_min_um
@@ -337,10 +341,15 @@ class MicroRobotEnv(gym.Env):
     def _info(self, reached: bool) -> dict[str, Any]:
         return {"is_success": bool(reached), "distance": self._dist, "steps": self.steps}
 
-    def render(self) -> np.ndarray:
-        """The processed view (64x64 RGB) upscaled 4x for viewing."""
+    def render(self, upscale: int = 4) -> np.ndarray:
+        """The processed view upscaled ``upscale`` times, with the episode's path drawn (green)."""
         img = self._image if self.state is not None else self.view.background
-        return np.repeat(np.repeat(img, 4, axis=0), 4, axis=1)
+        big = np.ascontiguousarray(np.repeat(np.repeat(img, upscale, axis=0), upscale, axis=1))
+        if self.state is not None and len(self._trail) > 1:
+            view = self.view.transform.apply(np.asarray(self._trail, dtype=np.float64))
+            pts = np.round(view * upscale - 0.5).astype(np.int32).reshape(-1, 1, 2)
+            cv2.polylines(big, [pts], False, (0, 160, 0), 1, cv2.LINE_AA)
+        return big
 
     def config(self) -> dict[str, Any]:
         """The resolved physics and reward configuration, for run records."""
