@@ -6,6 +6,8 @@ training at a fixed ratio; the parallel loop trains while the env waits, with th
 adaptive ratio between ``--min-ratio`` and ``--max-ratio``. Headline:
 ``wallclock_speedup`` (sync wall time / parallel wall time to the success threshold; when
 a run never reaches it, its whole wall time is a lower bound) and ``achieved_ratio``.
+Both use a training preset (by default ``configs/default.yaml``, the agent settings of
+``make run``) with one env, the env delay, the budget and the ratios changed.
 """
 
 from __future__ import annotations
@@ -24,19 +26,24 @@ def main() -> None:
     """Run sync and parallel and write the JSON and PNG."""
     started = time.time()
     p = parser("parallel", __doc__.splitlines()[0])
-    p.add_argument("--env-rate", type=float, default=20.0, help="env steps per second")
-    p.add_argument("--budget", type=int, default=6_000, help="env steps at most")
+    p.add_argument("--env-rate", type=float, default=30.0, help="env steps per second")
+    p.add_argument("--budget", type=int, default=12_000, help="env steps at most")
     p.add_argument("--threshold", type=float, default=0.8)
-    p.add_argument("--train-ratio", type=float, default=64.0, help="the sync loop's ratio")
+    p.add_argument("--train-ratio", type=float, default=128.0, help="the sync loop's ratio")
     p.add_argument("--min-ratio", type=float, default=32.0)
     p.add_argument("--max-ratio", type=float, default=512.0)
     p.add_argument("--cells", type=int, default=2)
+    p.add_argument("--config", default="default", help="training preset (default: make run's)")
     args = p.parse_args()
-    base = dict(env="microdreamer/Maze-v0",
-                env_kwargs={"layout_kwargs": {"cells": args.cells}, "max_steps": 100},
-                env_delay_s=1.0 / args.env_rate, num_envs=1, total_steps=args.budget,
-                prefill=500, eval_every=500, eval_episodes=10, target_success=args.threshold,
-                log_every=250)
+    from microdreamer.cli import load_config
+
+    base = load_config(args.config, {})
+    base.update(env="microdreamer/Maze-v0", env_delay_s=1.0 / args.env_rate, num_envs=1,
+                total_steps=args.budget, prefill=2_000, eval_every=1_000, eval_episodes=10,
+                target_success=args.threshold, log_every=500)
+    base["env_kwargs"] = {**base.get("env_kwargs", {}),
+                          "layout_kwargs": {"cells": args.cells}}
+    base.pop("train_ratio", None)
     if args.quick:
         base.update(total_steps=300, prefill=100, eval_every=150, eval_episodes=2,
                     target_success=None, env_delay_s=0.005)

@@ -4,6 +4,8 @@ Reproduces the paper's finding that higher ratios need fewer environment interac
 The ratio is DreamerV3's (replayed steps trained per env step; see microdreamer.train).
 Each ratio gets the same env-step budget; higher ratios cost more wall time per env step,
 so the largest ones run only where the budget allows (``--ratios``).
+Every run uses a training preset (by default ``configs/default.yaml``, the agent settings
+of ``make run``) with only the ratio, budget, layout size and episode limit changed.
 Headline: ``steps_to_90`` per ratio (None: not reached within the budget).
 """
 
@@ -23,21 +25,26 @@ def main() -> None:
     """Run the sweep and write its JSON and PNG."""
     started = time.time()
     p = parser("training_ratio", __doc__.splitlines()[0])
-    p.add_argument("--ratios", type=float, nargs="+", default=[1, 10, 100])
+    p.add_argument("--ratios", type=float, nargs="+", default=[10, 32, 128])
+    p.add_argument("--config", default="default", help="training preset (default: make run's)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (preset's if unset)")
     p.add_argument("--env", default="microdreamer/Maze-v0")
     p.add_argument("--cells", type=int, default=2)
-    p.add_argument("--max-steps", type=int, default=100)
-    p.add_argument("--budget", type=int, default=12_000, help="env steps per ratio")
+    p.add_argument("--max-steps", type=int, default=60)
+    p.add_argument("--budget", type=int, default=16_000, help="env steps per ratio")
     p.add_argument("--threshold", type=float, default=0.9)
     args = p.parse_args()
+    from microdreamer.cli import load_config
+
     runs = {}
     for ratio in args.ratios:
-        cfg = dict(env=args.env,
-                   env_kwargs={"layout_kwargs": {"cells": args.cells},
-                               "max_steps": args.max_steps},
-                   total_steps=args.budget, train_ratio=ratio, prefill=1_000,
-                   eval_every=max(args.budget // 8, 500), eval_episodes=20,
-                   target_success=args.threshold, num_envs=4, log_every=1_000)
+        cfg = load_config(args.config, {})
+        cfg.update(env=args.env, total_steps=args.budget, train_ratio=ratio,
+                   eval_every=max(args.budget // 8, 500), target_success=args.threshold)
+        cfg["env_kwargs"] = {**cfg.get("env_kwargs", {}), "max_steps": args.max_steps,
+                             "layout_kwargs": {"cells": args.cells}}
+        if args.threads is not None:
+            cfg["threads"] = args.threads
         if args.quick:
             cfg.update(total_steps=400, prefill=200, eval_every=200, eval_episodes=2,
                        train_ratio=min(ratio, 8.0), target_success=None)
