@@ -48,7 +48,7 @@ class GeodesicPlanner:
         aim = self._aim_point(field, x, y, env)
         dx, dy = aim[0] - x, aim[1] - y
         remaining = math.hypot(env.target[0] - x, env.target[1] - y)
-        return self._best_action(env, dx, dy, remaining)
+        return self._best_action(env, dx, dy, remaining, x, y)
 
     @staticmethod
     def _predicted_position(env: MicroRobotEnv) -> tuple[float, float]:
@@ -85,8 +85,9 @@ class GeodesicPlanner:
             return np.asarray(env.target, dtype=np.float64)
         return np.array([cx, cy], dtype=np.float64)
 
-    def _best_action(self, env: MicroRobotEnv, dx: float, dy: float,
-                     remaining: float) -> int | np.ndarray:
+    def _best_action(self, env: MicroRobotEnv, dx: float, dy: float, remaining: float,
+                     x: float, y: float) -> int | np.ndarray:
+        """The action towards (dx, dy) from the predicted position (x, y)."""
         norm = math.hypot(dx, dy)
         if norm < 1e-9:
             return 0 if env.action_type != "continuous" else np.zeros(env.action_space.shape,
@@ -122,7 +123,6 @@ class GeodesicPlanner:
         # The action whose calibrated drift is closest to the desired velocity, among those
         # whose move over the next step keeps clear of the walls (the fast PZTs cross much
         # of a corridor in one step, so aiming alone overshoots into the walls).
-        x, y = self._predicted_position(env)
         reach = phys.dt * env.frame_skip
         free_r = radius / env.layout.um_per_px
         errors = np.array([math.hypot(vx - ux * speed, vy - uy * speed) for vx, vy in drifts])
