@@ -13,16 +13,14 @@ import time
 
 try:
     from common import parser, write_result
-    from training import plot_success, run
+    from training import plot_success, preset, run
 except ImportError:
     from benchmarks.common import parser, write_result
-    from benchmarks.training import plot_success, run
+    from benchmarks.training import plot_success, preset, run
 
 
 def main() -> None:
     """Run the maze benchmark and write its JSON and PNG."""
-    from microdreamer.cli import load_config
-
     started = time.time()
     p = parser("agent_maze", __doc__.splitlines()[0])
     p.add_argument("--config", default="default", help="training preset (default: make run's)")
@@ -30,9 +28,7 @@ def main() -> None:
     p.add_argument("--budget", type=int, default=None, help="env steps at most")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
-    cfg = load_config(args.config, {"seed": args.seed})
-    if args.cells is not None:
-        cfg["env_kwargs"].setdefault("layout_kwargs", {})["cells"] = args.cells
+    cfg = preset(args.config, cells=args.cells, seed=args.seed)
     if args.budget is not None:
         cfg["total_steps"] = args.budget
     if args.quick:

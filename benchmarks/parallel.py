@@ -16,10 +16,10 @@ import time
 
 try:
     from common import parser, write_result
-    from training import plot_success, run, wall_to
+    from training import plot_success, preset, run, wall_to
 except ImportError:
     from benchmarks.common import parser, write_result
-    from benchmarks.training import plot_success, run, wall_to
+    from benchmarks.training import plot_success, preset, run, wall_to
 
 
 def main() -> None:
@@ -35,14 +35,10 @@ def main() -> None:
     p.add_argument("--cells", type=int, default=2)
     p.add_argument("--config", default="default", help="training preset (default: make run's)")
     args = p.parse_args()
-    from microdreamer.cli import load_config
-
-    base = load_config(args.config, {})
-    base.update(env="microdreamer/Maze-v0", env_delay_s=1.0 / args.env_rate, num_envs=1,
-                total_steps=args.budget, prefill=2_000, eval_every=1_000, eval_episodes=10,
-                target_success=args.threshold, log_every=500)
-    base["env_kwargs"] = {**base.get("env_kwargs", {}),
-                          "layout_kwargs": {"cells": args.cells}}
+    base = preset(args.config, args.cells, env="microdreamer/Maze-v0",
+                  env_delay_s=1.0 / args.env_rate, num_envs=1, total_steps=args.budget,
+                  prefill=2_000, eval_every=1_000, eval_episodes=10,
+                  target_success=args.threshold, log_every=500)
     base.pop("train_ratio", None)
     if args.quick:
         base.update(total_steps=300, prefill=100, eval_every=150, eval_episodes=2,

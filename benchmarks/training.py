@@ -11,6 +11,22 @@ from typing import Any
 from microdreamer.train import TrainConfig, train
 
 
+def preset(name: str, cells: int | None = None, max_steps: int | None = None,
+           **overrides: Any) -> dict[str, Any]:
+    """A training preset (``configs/NAME.yaml`` or a file) with the maze size, the episode
+    limit and TrainConfig fields overridden: the learning benchmarks' common set-up."""
+    from microdreamer.cli import load_config
+
+    cfg = load_config(name, {})
+    cfg.update(overrides)
+    env_kwargs = cfg.setdefault("env_kwargs", {})
+    if cells is not None:
+        env_kwargs["layout_kwargs"] = {**env_kwargs.get("layout_kwargs", {}), "cells": cells}
+    if max_steps is not None:
+        env_kwargs["max_steps"] = max_steps
+    return cfg
+
+
 def run(name: str, out_dir: Path | None = None, **cfg: Any) -> dict[str, Any]:
     """Train once with ``cfg`` (TrainConfig fields); return the summary with wall time."""
     parent = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="mdbench-"))

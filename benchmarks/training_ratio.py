@@ -15,10 +15,10 @@ import time
 
 try:
     from common import parser, write_result
-    from training import plot_success, run, steps_to
+    from training import plot_success, preset, run, steps_to
 except ImportError:
     from benchmarks.common import parser, write_result
-    from benchmarks.training import plot_success, run, steps_to
+    from benchmarks.training import plot_success, preset, run, steps_to
 
 
 def main() -> None:
@@ -34,15 +34,11 @@ def main() -> None:
     p.add_argument("--budget", type=int, default=16_000, help="env steps per ratio")
     p.add_argument("--threshold", type=float, default=0.9)
     args = p.parse_args()
-    from microdreamer.cli import load_config
-
     runs = {}
     for ratio in args.ratios:
-        cfg = load_config(args.config, {})
-        cfg.update(env=args.env, total_steps=args.budget, train_ratio=ratio,
-                   eval_every=max(args.budget // 8, 500), target_success=args.threshold)
-        cfg["env_kwargs"] = {**cfg.get("env_kwargs", {}), "max_steps": args.max_steps,
-                             "layout_kwargs": {"cells": args.cells}}
+        cfg = preset(args.config, args.cells, args.max_steps, env=args.env,
+                     total_steps=args.budget, train_ratio=ratio,
+                     eval_every=max(args.budget // 8, 500), target_success=args.threshold)
         if args.threads is not None:
             cfg["threads"] = args.threads
         if args.quick:
