@@ -27,8 +27,11 @@ def main() -> None:
     p.add_argument("--cells", type=int, default=None, help="maze cells per side")
     p.add_argument("--budget", type=int, default=None, help="env steps at most")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: preset's)")
     args = p.parse_args()
     cfg = preset(args.config, cells=args.cells, seed=args.seed)
+    if args.threads is not None:
+        cfg["threads"] = args.threads
     if args.budget is not None:
         cfg["total_steps"] = args.budget
     if args.quick:

@@ -2,12 +2,16 @@
 
 Usage: ``python benchmarks/agent_speed.py [--quick] [--out FILE] [--presets tiny,small]``
 
-Measures, on a ``{image: 64x64x3 uint8}`` observation with a 4-way discrete action:
-updates/s at batch 16 x 64 and at each preset's own batch, and policy latency (1 and 16
-envs). Then installs sheeprl from PyPI into a separate venv (``/tmp/sheeprl-venv``) and runs
-its DreamerV3 update at the nearest size in the same run, reporting ``speedup_vs_sheeprl``;
-if that install or run fails, the reason is recorded instead of a number.
-A full run writes ``benchmarks/results/agent_speed.json``; ``--quick`` is a smoke run.
+Measures, on a ``{image: 64x64x3 uint8}`` observation with a 4-way discrete action, in
+float32 and (where the CPU or GPU computes it natively) bf16 autocast: updates/s at batch
+16 x 64 and at each preset's own batch, and policy latency (1 and 16 envs). Then, for
+sheeprl's DreamerV3 sizes XS and S, it times our agent built at that size's dimensions
+(``MATCHED``) and sheeprl itself, installed from PyPI into a separate venv
+(``/tmp/sheeprl-venv``), at the same batch, threads and precision (``32-true`` /
+``bf16-mixed``) in the same run; ``speedup_vs_sheeprl`` is the worst of those ratios. If the
+install or run fails, the reason is recorded instead of a number.
+A full run writes ``benchmarks/results/agent_speed.json`` and ``.png``; ``--quick`` is a
+smoke run (``agent_speed_quick.json``).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import numpy as np
 import torch
 
 from microdreamer.agent import Agent, AgentConfig
+from microdreamer.agent.runtime import cpu_bf16_supported
 
 try:
     from common import machine
@@ -75,22 +80,46 @@ def time_policy(agent: Agent, n: int, steps: int = 30) -> float:
     return float(np.median(times))
 
 
-def bench_preset(name: str, quick: bool, device: str) -> dict:
+#: our agent at the dimensions of sheeprl's DreamerV3 sizes (its configs/algo/dreamer_v3_*.yaml:
+#: dense units, MLP layers, CNN channel multiplier with mults 1-2-4-8, recurrent and hidden
+#: sizes, 32x32 latents), so each speed ratio compares two implementations of one model
+MATCHED = {
+    "dreamer_v3_XS": dict(deter=256, hidden=256, units=256, mlp_layers=1, cnn_depth=24,
+                          cnn_mults=(1, 2, 4, 8), stoch=32, classes=32, blocks=8),
+    "dreamer_v3_S": dict(deter=512, hidden=512, units=512, mlp_layers=2, cnn_depth=32,
+                         cnn_mults=(1, 2, 4, 8), stoch=32, classes=32, blocks=8),
+}
+
+
+def bench_config(cfg: AgentConfig, quick: bool, device: str, latency: bool = True) -> dict:
+    """Params, updates at 16 x 64 (and the preset's batch) and policy latency of one config."""
     obs_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)})
-    cfg = AgentConfig.from_preset(name)
     agent = Agent(obs_space, gym.spaces.Discrete(4), cfg, device=device)
-    out: dict = {"params": agent.num_params(), "config": cfg.to_dict()}
+    out: dict = {"params": agent.num_params(), "amp": cfg.amp, "config": cfg.to_dict()}
     if quick:
         out["update_preset_batch"] = time_updates(agent, 4, 16, 2, 10.0)
+        return out
+    out["update_16x64"] = time_updates(agent, 16, 64, 3, 30.0)
+    if [cfg.batch_size, cfg.batch_length] != [16, 64]:
+        out["update_preset_batch"] = time_updates(
+            agent, cfg.batch_size, cfg.batch_length, 3, 30.0)
     else:
-        out["update_16x64"] = time_updates(agent, 16, 64, 3, 30.0)
-        if [cfg.batch_size, cfg.batch_length] != [16, 64]:
-            out["update_preset_batch"] = time_updates(
-                agent, cfg.batch_size, cfg.batch_length, 3, 30.0)
-        else:
-            out["update_preset_batch"] = out["update_16x64"]
-    out["policy_latency_s"] = {"envs_1": time_policy(agent, 1), "envs_16": time_policy(agent, 16)}
+        out["update_preset_batch"] = out["update_16x64"]
+    if latency:
+        out["policy_latency_s"] = {"envs_1": time_policy(agent, 1),
+                                   "envs_16": time_policy(agent, 16)}
     return out
+
+
+def precisions(device: str) -> list[str | None]:
+    """float32 always; bf16 autocast where the device computes it natively."""
+    bf16 = torch.cuda.is_bf16_supported() if device == "cuda" else cpu_bf16_supported()
+    return [None, "bf16"] if bf16 else [None]
+
+
+def label(amp: str | None) -> str:
+    """Precision label of a result: fp32 or bf16."""
+    return amp or "fp32"
 
 
 # ------------------------------------------------------------------------------ sheeprl
@@ -100,6 +129,7 @@ warnings.filterwarnings("ignore")
 import torch
 torch.set_num_threads(int(sys.argv[1]))
 B, T, N, SIZE = int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+PRECISION = sys.argv[6]
 import hydra
 from hydra import compose, initialize_config_module
 from lightning.fabric import Fabric
@@ -116,7 +146,7 @@ with initialize_config_module(version_base="1.3", config_module="sheeprl.configs
         "env.screen_size=64", "fabric.accelerator=cpu", "metric.log_level=0"])
 from omegaconf import OmegaConf
 cfg = dotdict(OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True))
-fabric = Fabric(accelerator="cpu", devices=1, precision="32-true")
+fabric = Fabric(accelerator="cpu", devices=1, precision=PRECISION)
 obs_space = gym.spaces.Dict({"rgb": gym.spaces.Box(0, 255, (3, 64, 64), np.uint8)})
 actions_dim = (4,)
 wm, actor, critic, target_critic, player = build_agent(
@@ -146,11 +176,12 @@ for i in range(N + 1):
     if i:
         times.append(time.perf_counter() - t0)
 print("RESULT " + json.dumps({"params": nparams, "times": times,
-                              "algo_size": SIZE}))
+                              "algo_size": SIZE, "precision": PRECISION}))
 '''
 
 
-def sheeprl_bench(b: int, t: int, updates: int, threads: int, size: str) -> dict:
+def sheeprl_bench(b: int, t: int, updates: int, threads: int, size: str,
+                  precision: str = "32-true") -> dict:
     """Install sheeprl in a separate venv and time its DreamerV3 update; never fakes numbers."""
     py = SHEEPRL_VENV / "bin" / "python"
     log: list[str] = []
@@ -170,7 +201,7 @@ def sheeprl_bench(b: int, t: int, updates: int, threads: int, size: str) -> dict
         script = SHEEPRL_VENV / "bench_sheeprl.py"
         script.write_text(SHEEPRL_SCRIPT)
         run = subprocess.run([str(py), str(script), str(threads), str(b), str(t), str(updates),
-                              size],
+                              size, precision],
                              capture_output=True, text=True, timeout=1800)
         for line in run.stdout.splitlines():
             if line.startswith("RESULT "):
@@ -184,7 +215,42 @@ def sheeprl_bench(b: int, t: int, updates: int, threads: int, size: str) -> dict
         return {"ok": False, "reason": f"{type(err).__name__}: {err}", "log": log}
 
 
+SHEEPRL_PRECISION = {None: "32-true", "bf16": "bf16-mixed"}
+
+
+def plot(report: dict, path: Path) -> None:
+    """Updates/s at 16 x 64: our presets and matched configs beside sheeprl, per precision."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = []
+    for group in ("presets", "matched"):
+        for name, by_prec in report[group].items():
+            for prec, res in by_prec.items():
+                if "update_16x64" in res:
+                    rows.append((f"ours {name} {prec}", res["update_16x64"]["updates_per_s"]))
+    for size, by_prec in report["sheeprl"].items():
+        for prec, res in by_prec.items() if isinstance(by_prec, dict) else ():
+            if isinstance(res, dict) and res.get("ok"):
+                rows.append((f"sheeprl {size.split('_')[-1]} {prec}", res["updates_per_s"]))
+    if not rows:
+        return
+    fig, ax = plt.subplots(figsize=(7, 0.35 * len(rows) + 1.2))
+    ax.barh([r[0] for r in rows][::-1], [r[1] for r in rows][::-1],
+            color=["tab:orange" if r[0].startswith("sheeprl") else "tab:blue"
+                   for r in rows][::-1])
+    ax.set_xlabel("full updates per second (batch 16 x 64)")
+    ax.set_title(f"DreamerV3 update speed, {report['machine']['cpu']}, "
+                 f"{report['machine']['torch_threads']} threads", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> None:
+    """Time our presets, our agent at sheeprl's sizes, and sheeprl; write JSON and PNG."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smoke run (< 1 min)")
     ap.add_argument("--out", type=Path, default=None)
@@ -196,51 +262,66 @@ def main(argv: list[str] | None = None) -> None:
     device = "cuda" if torch.cuda.is_available() else "cpu"
     names = args.presets.split(",") if args.presets else (
         ["tiny"] if args.quick else ["tiny", "small", "medium", "large", "lab"])
+    precs = [None] if args.quick else precisions(device)
     results: dict = {}
     for name in names:
-        print(f"[agent_speed] preset {name} ...", flush=True)
-        results[name] = bench_preset(name, args.quick, device)
-        key = "update_preset_batch" if args.quick else "update_16x64"
-        print(f"  params {results[name]['params']['total']:,}  "
-              f"{results[name][key]['s_per_update']:.3f} s/update", flush=True)
-    sheeprl = {"ok": False, "reason": "skipped (--quick or --no-sheeprl)"}
+        for amp in precs:
+            print(f"[agent_speed] preset {name} {label(amp)} ...", flush=True)
+            res = bench_config(AgentConfig.from_preset(name, amp=amp), args.quick, device)
+            results.setdefault(name, {})[label(amp)] = res
+            key = "update_preset_batch" if args.quick else "update_16x64"
+            print(f"  params {res['params']['total']:,}  {res[key]['s_per_update']:.3f} s/update",
+                  flush=True)
+    matched: dict = {}
+    sheeprl: dict = {}
     if not args.quick and not args.no_sheeprl:
-        print("[agent_speed] sheeprl DreamerV3 (separate venv) ...", flush=True)
-        sheeprl = {s: sheeprl_bench(16, 64, 3, args.threads, s)
-                   for s in ("dreamer_v3_XS", "dreamer_v3_S")}
+        for size, dims in MATCHED.items():
+            for amp in precs:
+                print(f"[agent_speed] ours at {size} dims, {label(amp)} ...", flush=True)
+                cfg = AgentConfig.from_preset("tiny", **dims, amp=amp, batch_size=16,
+                                              batch_length=64)
+                matched.setdefault(size, {})[label(amp)] = bench_config(
+                    cfg, False, device, latency=False)
+                print(f"[agent_speed] sheeprl {size} {SHEEPRL_PRECISION[amp]} ...", flush=True)
+                sheeprl.setdefault(size, {})[label(amp)] = sheeprl_bench(
+                    16, 64, 3, args.threads, size, SHEEPRL_PRECISION[amp])
     headline: dict = {"updates_per_s": {
-        n: r.get("update_16x64", r["update_preset_batch"])["updates_per_s"]
-        for n, r in results.items()}}
-    done = {k: v for k, v in sheeprl.items() if isinstance(v, dict) and v.get("ok")}
-    if done:
-        # pair each sheeprl size with our preset nearest in parameter count
-        pairs = {}
-        for size, res in done.items():
-            def dist(n: str, r: dict = res) -> float:
-                return abs(np.log(results[n]["params"]["total"] / r["params"]))
-
-            near = min(results, key=dist)
-            ours = results[near].get("update_16x64", results[near]["update_preset_batch"])
-            pairs[size] = {"preset": near, "ours_params": results[near]["params"]["total"],
-                           "sheeprl_params": res["params"],
-                           "speedup": ours["updates_per_s"] / res["updates_per_s"]}
+        f"{n} {p}": r.get("update_16x64", r["update_preset_batch"])["updates_per_s"]
+        for n, by_prec in results.items() for p, r in by_prec.items()}}
+    pairs = {}
+    for size, by_prec in sheeprl.items():
+        for prec, res in by_prec.items():
+            if not res.get("ok"):
+                continue
+            ours = matched[size][prec]
+            pairs[f"{size} {prec}"] = {
+                "ours_params": ours["params"]["total"], "sheeprl_params": res["params"],
+                "ours_s_per_update": ours["update_16x64"]["s_per_update"],
+                "sheeprl_s_per_update": res["s_per_update"],
+                "speedup": ours["update_16x64"]["updates_per_s"] / res["updates_per_s"]}
+    if pairs:
+        # the headline is the worst same-precision ratio over the matched sizes
         headline["speedup_vs_sheeprl"] = min(p["speedup"] for p in pairs.values())
-        headline["speedup_vs_sheeprl_pairs"] = pairs
+        headline["speedup_vs_sheeprl_pairs"] = {k: round(v["speedup"], 3)
+                                                for k, v in pairs.items()}
     else:
         headline["speedup_vs_sheeprl"] = None
-        headline["sheeprl_unavailable"] = {k: v.get("reason") for k, v in sheeprl.items()
-                                           if isinstance(v, dict)} or sheeprl.get("reason")
+        headline["sheeprl_unavailable"] = ({f"{s} {p}": r.get("reason")
+                                            for s, b in sheeprl.items() for p, r in b.items()}
+                                           or "skipped (--quick or --no-sheeprl)")
     versions = {"python": platform.python_version(), "torch": torch.__version__,
                 "numpy": np.__version__, "gymnasium": gym.__version__}
-    report = {"headline": headline, "presets": results, "sheeprl": sheeprl,
+    report = {"headline": headline, "presets": results, "matched": matched, "sheeprl": sheeprl,
+              "pairs": pairs,
               "command": " ".join([Path(sys.argv[0]).name] + (argv or sys.argv[1:])),
               "machine": machine(), "versions": versions, "device": device,
               "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
-    out = args.out or (None if args.quick else ROOT / "results" / "agent_speed.json")
-    if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(report, indent=2))
-        print(f"[agent_speed] wrote {out}")
+    out = args.out or ROOT / "results" / ("agent_speed_quick.json" if args.quick
+                                          else "agent_speed.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2))
+    plot(report, out.with_suffix(".png"))
+    print(f"[agent_speed] wrote {out}")
     print(json.dumps(headline, indent=2))
 
 

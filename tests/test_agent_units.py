@@ -24,6 +24,7 @@ from microdreamer.agent.nets import (
     unimix_logits,
 )
 from microdreamer.agent.optim import LaProp
+from microdreamer.agent.runtime import cpu_bf16_supported, keep_freed_memory
 
 torch.set_num_threads(2)
 
@@ -274,7 +275,10 @@ def test_agent_nonfinite_loss_is_named():
 
 
 def test_config_errors_and_presets():
-    assert set(PRESETS) == {"tiny", "small", "medium", "large", "lab"}
+    assert set(PRESETS) == {"size1m", "tiny", "small", "medium", "large", "lab"}
+    # the current code's size names resolve to the presets that follow them
+    assert AgentConfig.from_preset("size12m") == AgentConfig.from_preset("small")
+    assert AgentConfig.from_preset("size50m").deter == 4096
     with pytest.raises(ValueError, match="unknown agent preset"):
         AgentConfig.from_preset("huge")
     with pytest.raises(ValueError, match="unknown agent config key"):
@@ -288,3 +292,39 @@ def test_config_errors_and_presets():
     assert img_only.obs_keys == ["image"]
     with pytest.raises(KeyError, match="lacks"):
         img_only.train({"image": np.zeros((1, 2, 16, 16, 3), np.uint8)})
+
+
+def test_imagination_trains_the_actor_from_one_evaluation_per_state():
+    # REINFORCE: the rollout keeps the actor's graph, so the policy loss reaches the actor
+    # (and only the actor) although the dynamics ran without one
+    obs_space, act_space = _spaces(True)
+    agent = Agent(obs_space, act_space, AgentConfig.from_preset("tiny", **SMALL))
+    deter = torch.randn(4, agent.cfg.deter)
+    stoch = agent.wm.rssm.sample(agent.wm.rssm.prior_logp(deter)).detach()
+    losses, _, _ = agent._imagine(deter, stoch, torch.zeros(4, dtype=torch.bool))
+    losses["policy"].backward()
+    assert all(p.grad is not None for p in agent.actor.parameters())
+    assert all(p.grad is None for p in agent.wm.parameters())
+
+
+@pytest.mark.skipif(not cpu_bf16_supported(), reason="CPU without native bf16")
+def test_bf16_autocast_on_cpu_trains_with_finite_losses():
+    obs_space, act_space = _spaces(True)
+    agent = Agent(obs_space, act_space, AgentConfig.from_preset("tiny", **SMALL, amp="bf16"))
+    metrics = agent.train(_batch(obs_space, act_space))
+    assert np.isfinite(metrics["loss/total"])
+    action, _ = agent.policy({k: np.stack([obs_space[k].sample()] * 2) for k in obs_space},
+                             None, np.ones(2, bool))
+    assert action.shape == (2,)
+
+
+def test_unsupported_precision_is_a_clear_error():
+    obs_space, act_space = _spaces(True)
+    with pytest.raises(ValueError, match="fp16"):
+        Agent(obs_space, act_space, AgentConfig.from_preset("tiny", **SMALL, amp="fp16"))
+    with pytest.raises(ValueError, match="amp must be"):
+        Agent(obs_space, act_space, AgentConfig.from_preset("tiny", **SMALL, amp="int8"))
+
+
+def test_keep_freed_memory_is_idempotent():
+    assert keep_freed_memory() == keep_freed_memory()

@@ -16,6 +16,7 @@ from .behavior import Actor, Critic, PercentileNorm, lambda_return
 from .nets import twohot_loss, twohot_mean
 from .optim import LaProp
 from .presets import AgentConfig
+from .runtime import cpu_bf16_supported, keep_freed_memory
 from .world_model import WorldModel
 
 State = dict[str, torch.Tensor]
@@ -85,9 +86,9 @@ class Agent:
         self.enc_keys = self.wm.encoder.img_keys + self.wm.encoder.vec_keys
         self.step = 0
         self._make_optimizers()
-        self._amp = None
-        if self.device.type == "cuda" and cfg.amp:
-            self._amp = {"bf16": torch.bfloat16, "fp16": torch.float16}[cfg.amp]
+        self._amp = self._amp_dtype(cfg.amp)
+        if self.device.type == "cpu" and cfg.cpu_keep_memory:
+            keep_freed_memory()
         self._scaler = torch.amp.GradScaler("cuda") if self._amp == torch.float16 else None
         if cfg.compile:
             self.wm.encoder.compile()
@@ -117,10 +118,25 @@ class Agent:
                                            eps=cfg.adam_eps),
             }
 
+    def _amp_dtype(self, amp: str | None) -> torch.dtype | None:
+        if amp is None:
+            return None
+        if amp not in ("bf16", "fp16"):
+            raise ValueError(f"amp must be None, 'bf16' or 'fp16', not {amp!r}")
+        if self.device.type == "cuda":
+            return {"bf16": torch.bfloat16, "fp16": torch.float16}[amp]
+        if self.device.type == "cpu" and amp == "bf16":
+            if not cpu_bf16_supported():
+                raise ValueError("amp='bf16' on CPU needs native bf16 (AVX512-BF16 or AMX), "
+                                 "which this CPU lacks; leave amp unset for float32")
+            return torch.bfloat16
+        raise ValueError(f"amp={amp!r} is not supported on {self.device.type}; use 'bf16' "
+                         "(CPU with native bf16, CUDA) or 'fp16' (CUDA)")
+
     def _autocast(self) -> contextlib.AbstractContextManager:
         if self._amp is None:
             return contextlib.nullcontext()
-        return torch.autocast("cuda", dtype=self._amp)
+        return torch.autocast(self.device.type, dtype=self._amp)
 
     # ------------------------------------------------------------------ spaces
     def _to_env(self, action: torch.Tensor) -> np.ndarray:
@@ -218,16 +234,21 @@ class Agent:
             pairs = zip(params, acts, strict=True)
             ent = torch.stack([actor.logp_entropy(p, a.detach())[1] for p, a in pairs], 1)
         else:
-            # REINFORCE needs no gradient through the dynamics: roll out without a graph
-            with torch.no_grad():
-                for _ in range(cfg.imag_horizon):
-                    act = actor.sample(actor.dist(feats[-1]))
+            # REINFORCE needs no gradient through the dynamics: roll out without a graph,
+            # keeping only the actor's (it is evaluated once per state, not again after)
+            for _ in range(cfg.imag_horizon):
+                p = actor.dist(feats[-1])
+                with torch.no_grad():
+                    act = actor.sample(tuple(x.detach() if x is not None else x for x in p))
                     deter, stoch = rssm.img_step(deter, stoch, rssm.action_in(act))
                     feats.append(wm.feat(deter, stoch))
-                    acts.append(act)
+                acts.append(act)
+                params.append(p)
             feat = torch.stack(feats, 1)
             act = torch.stack(acts, 1)
-            logp, ent = actor.logp_entropy(actor.dist(feat[:, :-1]), act)
+            stacked = tuple(torch.stack(x, 1) if x[0] is not None else None
+                            for x in zip(*params, strict=True))
+            logp, ent = actor.logp_entropy(stacked, act)
 
         grad_ctx = frozen(wm) if backprop else torch.no_grad()
         with grad_ctx:

@@ -152,9 +152,11 @@ class Norm(nn.Module):
         self.bias = nn.Parameter(torch.zeros(dim)) if kind == "layer" else None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # weights in the input's dtype keep the fused kernels under bf16 autocast
+        w = self.weight.to(x.dtype)
         if self.kind == "rms":
-            return F.rms_norm(x, (self.dim,), self.weight, self.eps)
-        return F.layer_norm(x, (self.dim,), self.weight, self.bias, self.eps)
+            return F.rms_norm(x, (self.dim,), w, self.eps)
+        return F.layer_norm(x, (self.dim,), w, self.bias.to(x.dtype), self.eps)
 
 
 class NormAct(nn.Module):

@@ -1,23 +1,26 @@
 """Agent configuration and model-size presets.
 
-Sizes follow the current DreamerV3 code (``size12m`` ... ``size50m``), plus a CPU preset
-``tiny`` and the lab's 2023 ``large`` (``lab``). Parameter counts below are for the
-world model + actor + critic on a ``{image: 64x64x3}`` observation with a 4-way discrete
+Sizes follow the current DreamerV3 code (``size1m`` ... ``size50m``; ``size12m``,
+``size25m`` and ``size50m`` are aliases of ``small``, ``medium`` and ``large``), plus the
+CPU default ``tiny`` and the lab's 2023 ``large`` (``lab``). Parameter counts below are for
+the world model + actor + critic on a ``{image: 64x64x3}`` observation with a 4-way discrete
 action (``Agent.num_params()['total']``, measured; the slow critic is a buffer, not counted).
 
 ========  =====  ======  =====  =====  =======  ==========  =========================
 preset    deter  hidden  units  depth  classes  params      notes
 ========  =====  ======  =====  =====  =======  ==========  =========================
-tiny      512    128     128    16     16       2,812,518   CPU/tests; MLPs 2 layers
+size1m    512    64      64     4      4        768,606     current code ``size1m``
+tiny      512    128     128    16     16       2,812,518   CPU default; MLPs 2 layers
 small     2048   256     256    16     16       11,834,214  current code ``size12m``
 medium    3072   384     384    24     24       26,512,406  current code ``size25m``
 large     4096   512     512    32     32       47,031,494  current code ``size50m``
 lab       2048   768     768    64     32       47,495,558  2023 "large" dims, 4 layers
 ========  =====  ======  =====  =====  =======  ==========  =========================
 
-(world model / actor / critic for tiny: 2,483,683 / 148,228 / 180,607. ``tiny`` is above
-the reference's 1M because its decoder's input layer maps the 1024-d latent to a 4x4x64
-map (1.05M weights); the ``lab`` preset keeps the 2023 paper's large sizes but the current
+(world model / actor / critic for tiny: 2,483,683 / 148,228 / 180,607. ``tiny`` is wider
+than ``size1m`` (16x16 latents against 32x4, CNN depth 16 against 4): the default run and
+the learning tests were tuned on it; 1.05M of its weights are the decoder's input layer,
+1024-d latent to a 4x4x64 map, and its vector-only model has 1.5M. The ``lab`` preset keeps the 2023 paper's large sizes but the current
 recipe, add ``v1=True`` for the 2023 choices.)
 
 (``benchmarks/agent_speed.py`` records the counts with its timings.)
@@ -115,7 +118,8 @@ class AgentConfig:
     ac_clip: float = 100.0
     # --- run-time
     compile: bool = False  # torch.compile the update (CUDA mostly; CPU needs a C++ compiler)
-    amp: str | None = None  # "bf16" | "fp16" autocast on CUDA; ignored on CPU
+    amp: str | None = None  # "bf16" autocast (CUDA, or CPUs with native bf16) | "fp16" (CUDA)
+    cpu_keep_memory: bool = True  # glibc keeps freed blocks for reuse (runtime.py says why)
     channels_last: bool = True
     batch_size: int = 16  # suggested replay batch for this preset (used by the trainer)
     batch_length: int = 32
@@ -134,8 +138,10 @@ class AgentConfig:
         ``v1=True`` applies the 2023 paper choices (LayerNorm GRU, dyn KL 0.5, Adam with
         per-module learning rates) before the other overrides.
         """
+        name = ALIASES.get(name, name)
         if name not in PRESETS:
-            raise ValueError(f"unknown agent preset {name!r}; choose one of {sorted(PRESETS)}")
+            raise ValueError(f"unknown agent preset {name!r}; choose one of "
+                             f"{sorted(PRESETS) + sorted(ALIASES)}")
         values: dict[str, Any] = {"preset": name, **PRESETS[name]}
         if overrides.get("v1"):
             for key, val in V1_OVERRIDES.items():
@@ -174,6 +180,8 @@ class AgentConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
+    "size1m": dict(deter=512, hidden=64, units=64, cnn_depth=4, classes=4, blocks=8,
+                   mlp_layers=3, batch_size=16, batch_length=64),
     "tiny": dict(deter=512, hidden=128, units=128, cnn_depth=16, classes=16, blocks=8,
                  mlp_layers=2, batch_size=16, batch_length=32),
     "small": dict(deter=2048, hidden=256, units=256, cnn_depth=16, classes=16, blocks=8,
@@ -185,3 +193,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     "lab": dict(deter=2048, hidden=768, units=768, cnn_depth=64, classes=32, blocks=8,
                 mlp_layers=4, batch_size=16, batch_length=64),
 }
+
+#: the current code's size names for the presets that follow it
+ALIASES: dict[str, str] = {"size12m": "small", "size25m": "medium", "size50m": "large"}
