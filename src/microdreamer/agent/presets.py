@@ -20,8 +20,8 @@ lab       2048   768     768    64     32       47,495,558  2023 "large" dims, 4
 (world model / actor / critic for tiny: 2,483,683 / 148,228 / 180,607. ``tiny`` is wider
 than ``size1m`` (16x16 latents against 32x4, CNN depth 16 against 4): the default run and
 the learning tests were tuned on it; 1.05M of its weights are the decoder's input layer,
-1024-d latent to a 4x4x64 map, and its vector-only model has 1.5M. The ``lab`` preset keeps the 2023 paper's large sizes but the current
-recipe, add ``v1=True`` for the 2023 choices.)
+1024-d latent to a 4x4x64 map, and its vector-only model has 1.5M. The ``lab`` preset keeps
+the 2023 paper's large sizes but the current recipe; add ``v1=True`` for the 2023 choices.)
 
 (``benchmarks/agent_speed.py`` records the counts with its timings.)
 
