@@ -176,6 +176,23 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    """Check a run's world model against its environment; print and save the report."""
+    from microdreamer.diagnose import diagnose, summary_lines
+    from microdreamer.train import make_env
+
+    cfg, agent, path = _load_run(args.run)
+    env = make_env(cfg)
+    report = diagnose(agent, env, episodes=args.episodes, states=args.states,
+                      horizon=args.horizon, rollouts=args.rollouts, seed=args.seed)
+    env.close()
+    report["checkpoint"] = str(path)
+    (Path(args.run) / "diagnose.json").write_text(json.dumps(report, indent=2))
+    print("\n".join(summary_lines(report)))
+    print(f"wrote {Path(args.run) / 'diagnose.json'}")
+    return 0
+
+
 def cmd_play(args: argparse.Namespace) -> int:
     """Play one greedy episode of a run's agent and write it as a GIF."""
     from microdreamer.train import evaluate
@@ -233,6 +250,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=123)
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("diagnose", help="check a run's world model against its env",
+                       description="Decoder error, reward predictions per reward class and "
+                       "imagined vs real returns per action (microdreamer/diagnose.py).")
+    p.add_argument("run")
+    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--states", type=int, default=8)
+    p.add_argument("--horizon", type=int, default=6)
+    p.add_argument("--rollouts", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_diagnose)
 
     p = sub.add_parser("play", help="play one episode of a trained run as a GIF")
     p.add_argument("run")

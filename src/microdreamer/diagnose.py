@@ -1,0 +1,209 @@
+"""World-model diagnostics: does the model know what the actor is optimising?
+
+Three checks on fresh episodes of the agent's own (sampled) policy:
+
+* ``reconstruction``: decoder error of each vector key from the posterior (mean absolute
+  error in the key's units) and the image MSE, i.e. whether the latent kept the state.
+* ``reward``: the reward head's mean prediction against the real mean, per reward class
+  (``low`` r <= -1, e.g. collisions; ``high`` r >= 1, e.g. reaching the target; ``mid``
+  otherwise), i.e. whether the rare events that decide the task are predicted.
+* ``imagination``: at sampled states, for each candidate action (every discrete action,
+  or ``candidates`` random ones of a Box), the model's discounted H-step return (take the
+  action, then follow the policy in imagination) against the real one (deep copies of the
+  environment, same action, then the same policy). Their per-state Pearson correlation
+  over actions tells model exploitation (low) from actor problems (high, yet bad policy).
+
+This is how the maze's learning problem was found (``README`` and the issue notes): at a
+reconstruction scale of 1 the vector model kept ~6 px of position and imagined returns
+correlated with real ones at ~0.1.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from .agent import Agent
+from .agent.nets import twohot_mean
+
+
+def _episode(agent: Agent, env: gym.Env, seed: int, keep_at: set[int]
+             ) -> tuple[dict[str, np.ndarray], list[tuple[gym.Env, dict, dict]]]:
+    """One sampled-policy episode as a (1, T) batch, plus (env copy, obs, agent state)
+    at the steps in ``keep_at`` (before the agent acts there)."""
+    obs, _ = env.reset(seed=seed)
+    state, first = None, np.array([True])
+    steps: dict[str, list] = {k: [] for k in agent.obs_keys}
+    rewards, actions, firsts, terms = [0.0], [None], [True], [False]
+    kept = []
+    for t in range(10**6):
+        for k in agent.obs_keys:
+            steps[k].append(obs[k])
+        if t in keep_at:
+            kept.append((copy.deepcopy(env), obs, state, first.copy()))
+        action, state = agent.policy({k: v[None] for k, v in obs.items()}, state, first)
+        obs, r, term, trunc, _ = env.step(action[0])
+        first = np.array([False])
+        if term or trunc:
+            break
+        rewards.append(float(r))
+        actions.append(action[0])
+        firsts.append(False)
+        terms.append(False)
+    # the final observation (after the last action) closes the sequence
+    for k in agent.obs_keys:
+        steps[k].append(obs[k])
+    rewards.append(float(r))
+    actions.append(action[0])
+    firsts.append(False)
+    terms.append(bool(term))
+    actions[0] = np.zeros_like(actions[1])
+    batch = {k: np.stack(v)[None] for k, v in steps.items()}
+    batch.update(action=np.stack(actions)[None], reward=np.asarray(rewards, np.float32)[None],
+                 is_first=np.asarray(firsts)[None], is_terminal=np.asarray(terms)[None])
+    return batch, kept
+
+
+@torch.no_grad()
+def _posterior_report(agent: Agent, batches: list[dict[str, np.ndarray]]) -> dict[str, Any]:
+    wm = agent.wm
+    errors: dict[str, list[float]] = {}
+    real, pred = [], []
+    for batch in batches:
+        data = agent._prep(batch)
+        _, deters, stochs, _ = wm.loss(data["obs"], data["action"], data["reward"],
+                                       data["is_first"], data["is_terminal"])
+        feat = wm.feat(deters, stochs).flatten(0, 1)
+        decoded = wm.decoder.predict(feat)
+        for key, value in decoded.items():
+            target = data["obs"][key].flatten(0, 1).float()
+            if key in wm.decoder.img_keys:
+                errors.setdefault(f"{key}_mse", []).append(
+                    float(((value - target / 255.0) ** 2).mean()))
+            else:
+                errors.setdefault(f"{key}_mae", []).append(float((value - target).abs().mean()))
+        real.append(batch["reward"][0, 1:])
+        pred.append(twohot_mean(wm.reward(feat), wm.bins).view(-1)[1:].numpy())
+    real_r, pred_r = np.concatenate(real), np.concatenate(pred)
+    classes = {"low": real_r <= -1.0, "high": real_r >= 1.0}
+    classes["mid"] = ~(classes["low"] | classes["high"])
+    reward = {name: {"steps": int(m.sum()),
+                     "real_mean": float(real_r[m].mean()) if m.any() else None,
+                     "pred_mean": float(pred_r[m].mean()) if m.any() else None}
+              for name, m in classes.items()}
+    return {"reconstruction": {k: float(np.mean(v)) for k, v in errors.items()},
+            "reward": reward}
+
+
+def _candidates(agent: Agent, count: int, rng: np.random.Generator) -> list[np.ndarray]:
+    space = agent.act_space
+    if isinstance(space, gym.spaces.Discrete):
+        return [np.int64(space.start + i) for i in range(int(space.n))]
+    return [rng.uniform(space.low, space.high).astype(np.float32) for _ in range(count)]
+
+
+@torch.no_grad()
+def _imagined_return(agent: Agent, state: dict, action: np.ndarray, horizon: int,
+                     rollouts: int) -> float:
+    wm, rssm, gamma = agent.wm, agent.wm.rssm, agent.cfg.gamma
+    deter = state["deter"].repeat(rollouts, 1)
+    stoch = state["stoch"].repeat(rollouts, 1)
+    act = agent._to_model(torch.as_tensor(np.asarray(action))).reshape(1, -1).repeat(rollouts, 1)
+    ret, live = torch.zeros(rollouts), torch.ones(rollouts)
+    for h in range(horizon):
+        deter, stoch = rssm.img_step(deter, stoch, rssm.action_in(act))
+        feat = wm.feat(deter, stoch)
+        ret += live * gamma**h * twohot_mean(wm.reward(feat), wm.bins)
+        live = live * torch.sigmoid(wm.cont(feat).squeeze(-1).float())
+        act = agent.actor.sample(agent.actor.dist(feat))
+    return float(ret.mean())
+
+
+def _real_return(agent: Agent, env: gym.Env, state: dict, action: np.ndarray, horizon: int,
+                 rollouts: int) -> float:
+    gamma, total = agent.cfg.gamma, 0.0
+    for _ in range(rollouts):
+        sim = copy.deepcopy(env)
+        st = {"deter": state["deter"], "stoch": state["stoch"],
+              "action": agent._to_model(torch.as_tensor(np.asarray(action))).reshape(1, -1)}
+        act, ret = action, 0.0
+        for h in range(horizon):
+            obs, r, term, trunc, _ = sim.step(act)
+            ret += gamma**h * float(r)
+            if term or trunc:
+                break
+            a, st = agent.policy({k: v[None] for k, v in obs.items()}, st, np.array([False]))
+            act = a[0]
+        total += ret
+    return total / rollouts
+
+
+def diagnose(agent: Agent, env: gym.Env, episodes: int = 3, states: int = 8,
+             horizon: int = 6, rollouts: int = 8, candidates: int = 8, seed: int = 0
+             ) -> dict[str, Any]:
+    """Run the three checks of this module's docstring; returns a JSON-ready report.
+
+    ``states`` states are taken at evenly spaced steps of the first episode; each costs
+    ``len(actions) * rollouts * horizon`` env steps for the real returns.
+    """
+    if episodes < 1 or states < 0 or horizon < 1 or rollouts < 1:
+        raise ValueError("diagnose needs episodes >= 1, states >= 0, horizon >= 1, "
+                         "rollouts >= 1")
+    rng = np.random.default_rng(seed)
+    max_steps = getattr(env.unwrapped, "max_steps", None) or 100
+    keep_at = {int(i) for i in np.linspace(0, max(0, int(max_steps) // 2), states)}
+    batches, kept = [], []
+    for ep in range(episodes):
+        batch, k = _episode(agent, env, seed + ep, keep_at if ep == 0 else set())
+        batches.append(batch)
+        kept += k
+    report = _posterior_report(agent, batches)
+    report["episodes"] = {"count": episodes,
+                          "mean_length": float(np.mean([b["reward"].shape[1] - 1
+                                                        for b in batches])),
+                          "mean_return": float(np.mean([b["reward"][0, 1:].sum()
+                                                        for b in batches]))}
+    per_state = []
+    for sim, obs, prev_state, first in kept:
+        # the agent's posterior at this observation (what it acts from)
+        _, st = agent.policy({k: v[None] for k, v in obs.items()}, prev_state, first)
+        acts = _candidates(agent, candidates, rng)
+        model = [_imagined_return(agent, st, a, horizon, rollouts) for a in acts]
+        real = [_real_return(agent, sim, st, a, horizon, rollouts) for a in acts]
+        corr = None
+        if np.std(model) > 1e-8 and np.std(real) > 1e-8:
+            corr = float(np.corrcoef(model, real)[0, 1])
+        per_state.append({"model": model, "real": real, "corr": corr,
+                          "abs_error": float(np.mean(np.abs(np.subtract(model, real))))})
+    corrs = [s["corr"] for s in per_state if s["corr"] is not None]
+    report["imagination"] = {
+        "horizon": horizon, "rollouts": rollouts, "states": len(per_state),
+        "mean_corr": float(np.mean(corrs)) if corrs else None,
+        "mean_abs_error": (float(np.mean([s["abs_error"] for s in per_state]))
+                           if per_state else None),
+        "per_state": per_state}
+    return report
+
+
+def summary_lines(report: dict[str, Any]) -> list[str]:
+    """Human-readable lines of a :func:`diagnose` report."""
+    lines = [f"episodes: {report['episodes']['count']}, mean length "
+             f"{report['episodes']['mean_length']:.0f}, mean return "
+             f"{report['episodes']['mean_return']:.2f}"]
+    for key, err in report["reconstruction"].items():
+        lines.append(f"decoder {key}: {err:.4g}")
+    for name, r in report["reward"].items():
+        if r["steps"]:
+            lines.append(f"reward {name} ({r['steps']} steps): real {r['real_mean']:+.3f}, "
+                         f"predicted {r['pred_mean']:+.3f}")
+    im = report["imagination"]
+    if im["states"]:
+        corr = "n/a" if im["mean_corr"] is None else f"{im['mean_corr']:+.2f}"
+        lines.append(f"imagined vs real {im['horizon']}-step return over actions: mean "
+                     f"correlation {corr}, mean abs error {im['mean_abs_error']:.3f} "
+                     f"({im['states']} states)")
+    return lines
