@@ -10,13 +10,41 @@ needed 430k env steps on its maze (GPU).
 from __future__ import annotations
 
 import time
+from pathlib import Path
+from typing import Any
 
 try:
     from common import parser, write_result
-    from training import plot_success, preset, run
+    from training import plot_success, preset, run, steps_to
 except ImportError:
     from benchmarks.common import parser, write_result
-    from benchmarks.training import plot_success, preset, run
+    from benchmarks.training import plot_success, preset, run, steps_to
+
+
+def resume(run_dir: Path, budget: int | None, threads: int | None) -> dict[str, Any]:
+    """Continue a stopped benchmark run; the summary covers both parts."""
+    import yaml
+
+    from microdreamer.runs import read_metrics
+    from microdreamer.train import TrainConfig, train
+
+    data = yaml.safe_load((run_dir / "config.yaml").read_text())["train"]
+    if budget is not None:
+        data["total_steps"] = budget
+    if threads is not None:
+        data["threads"] = threads
+    earlier = [m for m in read_metrics(run_dir / "metrics.jsonl") if "eval/success_rate" in m]
+    offset = earlier[-1]["wall_s"] if earlier else 0.0
+    started = time.time()
+    summary = train(TrainConfig.from_dict(data), resume=True)
+    later = [{**h, "wall_s": h["wall_s"] + offset} for h in summary["history"]]
+    summary["history"] = [{k: m[k] for k in later[0] if k in m} for m in earlier] + later \
+        if later else earlier
+    summary["steps_to_90"] = steps_to(summary["history"], 0.9)
+    summary["wall_s"] = offset + time.time() - started
+    summary["config"] = data
+    summary["resumed_at_step"] = earlier[-1]["step"] if earlier else 0
+    return summary
 
 
 def main() -> None:
@@ -28,16 +56,23 @@ def main() -> None:
     p.add_argument("--budget", type=int, default=None, help="env steps at most")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: preset's)")
+    p.add_argument("--resume", type=Path, default=None, metavar="RUN_DIR",
+                   help="continue a run folder of this benchmark to --budget env steps; the "
+                        "history and wall time include the earlier part")
     args = p.parse_args()
-    cfg = preset(args.config, cells=args.cells, seed=args.seed)
-    if args.threads is not None:
-        cfg["threads"] = args.threads
-    if args.budget is not None:
-        cfg["total_steps"] = args.budget
-    if args.quick:
-        cfg.update(total_steps=600, prefill=200, eval_every=300, eval_episodes=2,
-                   train_ratio=8.0, target_success=None)
-    summary = run("agent_maze", **cfg)
+    if args.resume is not None:
+        summary = resume(args.resume, args.budget, args.threads)
+        cfg = summary["config"]
+    else:
+        cfg = preset(args.config, cells=args.cells, seed=args.seed)
+        if args.threads is not None:
+            cfg["threads"] = args.threads
+        if args.budget is not None:
+            cfg["total_steps"] = args.budget
+        if args.quick:
+            cfg.update(total_steps=600, prefill=200, eval_every=300, eval_episodes=2,
+                       train_ratio=8.0, target_success=None)
+        summary = run("agent_maze", **cfg)
     cells = cfg["env_kwargs"].get("layout_kwargs", {}).get("cells")
     headline = {"steps_to_90": summary["steps_to_90"], "final_success": summary["final_success"],
                 "best_success": summary["best_success"], "wall_s": round(summary["wall_s"], 1),
