@@ -130,6 +130,10 @@ import torch
 torch.set_num_threads(int(sys.argv[1]))
 B, T, N, SIZE = int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
 PRECISION = sys.argv[6]
+if PRECISION != "32-true":
+    # bf16 probabilities fail torch.distributions' simplex check (sum off by rounding), so
+    # sheeprl's DreamerV3 cannot run bf16-mixed on CPU with validation on
+    torch.distributions.Distribution.set_default_validate_args(False)
 import hydra
 from hydra import compose, initialize_config_module
 from lightning.fabric import Fabric
@@ -228,9 +232,10 @@ def plot(report: dict, path: Path) -> None:
     rows = []
     for group in ("presets", "matched"):
         for name, by_prec in report[group].items():
+            what = name if group == "presets" else f"at sheeprl {name.split('_')[-1]} dims"
             for prec, res in by_prec.items():
                 if "update_16x64" in res:
-                    rows.append((f"ours {name} {prec}", res["update_16x64"]["updates_per_s"]))
+                    rows.append((f"ours {what} {prec}", res["update_16x64"]["updates_per_s"]))
     for size, by_prec in report["sheeprl"].items():
         for prec, res in by_prec.items() if isinstance(by_prec, dict) else ():
             if isinstance(res, dict) and res.get("ok"):
@@ -261,7 +266,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     device = "cuda" if torch.cuda.is_available() else "cpu"
     names = args.presets.split(",") if args.presets else (
-        ["tiny"] if args.quick else ["tiny", "small", "medium", "large", "lab"])
+        ["tiny"] if args.quick else ["size1m", "tiny", "small", "medium", "large", "lab"])
     precs = [None] if args.quick else precisions(device)
     results: dict = {}
     for name in names:
