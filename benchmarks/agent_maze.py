@@ -34,7 +34,14 @@ def resume(run_dir: Path, budget: int | None, threads: int | None) -> dict[str, 
     if threads is not None:
         data["threads"] = threads
     earlier = [m for m in read_metrics(run_dir / "metrics.jsonl") if "eval/success_rate" in m]
-    offset = earlier[-1]["wall_s"] if earlier else 0.0
+    # each part's eval wall times restart at 0: sum the parts (to each one's last eval)
+    offset, last = 0.0, 0.0
+    for m in earlier:
+        if m["wall_s"] < last:
+            offset += last
+        last = m["wall_s"]
+        m["wall_s"] += offset
+    offset += last
     started = time.time()
     summary = train(TrainConfig.from_dict(data), resume=True)
     later = [{**h, "wall_s": h["wall_s"] + offset} for h in summary["history"]]
