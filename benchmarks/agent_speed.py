@@ -237,8 +237,8 @@ def plot(report: dict, path: Path) -> None:
                 if "update_16x64" in res:
                     rows.append((f"ours {what} {prec}", res["update_16x64"]["updates_per_s"]))
     for size, by_prec in report["sheeprl"].items():
-        for prec, res in by_prec.items() if isinstance(by_prec, dict) else ():
-            if isinstance(res, dict) and res.get("ok"):
+        for prec, res in by_prec.items():
+            if res.get("ok"):
                 rows.append((f"sheeprl {size.split('_')[-1]} {prec}", res["updates_per_s"]))
     if not rows:
         return

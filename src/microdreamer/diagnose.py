@@ -126,10 +126,10 @@ def _imagined_return(agent: Agent, state: dict, action: np.ndarray, horizon: int
 def _real_return(agent: Agent, env: gym.Env, state: dict, action: np.ndarray, horizon: int,
                  rollouts: int) -> float:
     gamma, total = agent.cfg.gamma, 0.0
+    first_action = agent._to_model(torch.as_tensor(np.asarray(action))).reshape(1, -1)
     for _ in range(rollouts):
         sim = copy.deepcopy(env)
-        st = {"deter": state["deter"], "stoch": state["stoch"],
-              "action": agent._to_model(torch.as_tensor(np.asarray(action))).reshape(1, -1)}
+        st = {"deter": state["deter"], "stoch": state["stoch"], "action": first_action}
         act, ret = action, 0.0
         for h in range(horizon):
             obs, r, term, trunc, _ = sim.step(act)

@@ -220,35 +220,23 @@ class Agent:
         backprop = cfg.backprop_dynamics and not self.discrete
         feats = [wm.feat(deter, stoch)]
         acts, params = [], []
-        if backprop:
-            # gradients flow through the (frozen) model into the actions
-            with frozen(wm):
-                for _ in range(cfg.imag_horizon):
-                    p = actor.dist(feats[-1])
-                    act = actor.sample(p)
-                    deter, stoch = rssm.img_step(deter, stoch, rssm.action_in(act))
-                    feats.append(wm.feat(deter, stoch))
-                    acts.append(act)
-                    params.append(p)
-            feat = torch.stack(feats, 1)
-            pairs = zip(params, acts, strict=True)
-            ent = torch.stack([actor.logp_entropy(p, a.detach())[1] for p, a in pairs], 1)
-        else:
-            # REINFORCE needs no gradient through the dynamics: roll out without a graph,
-            # keeping only the actor's (it is evaluated once per state, not again after)
+        # Backprop: gradients flow through the (frozen) model into the actions. REINFORCE
+        # needs no graph through the dynamics, only the actor's, one evaluation per state.
+        dynamics_ctx = contextlib.nullcontext if backprop else torch.no_grad
+        with frozen(wm) if backprop else contextlib.nullcontext():
             for _ in range(cfg.imag_horizon):
                 p = actor.dist(feats[-1])
-                with torch.no_grad():
-                    act = actor.sample(tuple(x.detach() if x is not None else x for x in p))
+                with dynamics_ctx():
+                    act = actor.sample(p)
                     deter, stoch = rssm.img_step(deter, stoch, rssm.action_in(act))
                     feats.append(wm.feat(deter, stoch))
                 acts.append(act)
                 params.append(p)
-            feat = torch.stack(feats, 1)
-            act = torch.stack(acts, 1)
-            stacked = tuple(torch.stack(x, 1) if x[0] is not None else None
-                            for x in zip(*params, strict=True))
-            logp, ent = actor.logp_entropy(stacked, act)
+        feat = torch.stack(feats, 1)
+        act = torch.stack(acts, 1)
+        stacked = tuple(torch.stack(x, 1) if x[0] is not None else None
+                        for x in zip(*params, strict=True))
+        logp, ent = actor.logp_entropy(stacked, act.detach())
 
         grad_ctx = frozen(wm) if backprop else torch.no_grad()
         with grad_ctx:
