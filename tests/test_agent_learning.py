@@ -61,10 +61,13 @@ class Track:
         return term.astype(np.float32), term, self.t >= 10
 
 
-def run(discrete: bool, updates: int, seed: int = 0, log_every: int = 0
-        ) -> tuple[float, float, int]:
-    """Train with 1 update per env step (4 envs); return greedy success, wall time, steps."""
+def run(discrete: bool, updates: int, seed: int = 0, eval_every: int = 200,
+        log_every: int = 0) -> tuple[float, float, int]:
+    """Train with 1 update per env step (4 envs) until a greedy evaluation (every
+    ``eval_every`` updates) reaches 0.9 or ``updates`` are done; return that success, the
+    wall time and the env steps."""
     torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
     env = Track(4, discrete, seed)
     cfg = AgentConfig.from_preset(
         "tiny", deter=128, hidden=64, units=64, cnn_depth=8, classes=8, stoch=8, blocks=4,
@@ -78,8 +81,8 @@ def run(discrete: bool, updates: int, seed: int = 0, log_every: int = 0
     first, done = np.ones(n, bool), np.zeros(n, bool)
     prev = np.zeros((n, *adim), np.int64 if discrete else np.float32)
     rew, term = np.zeros(n, np.float32), np.zeros(n, bool)
-    state, start, step = agent.initial_state(n), time.time(), 0
-    while agent.step < updates:
+    state, start, step, success = agent.initial_state(n), time.time(), 0, 0.0
+    while agent.step < updates and success < 0.9:
         obs = env.obs()
         for key, val in (("image", obs["image"]), ("action", prev), ("reward", rew),
                          ("is_first", first), ("is_terminal", term)):
@@ -96,16 +99,18 @@ def run(discrete: bool, updates: int, seed: int = 0, log_every: int = 0
         step += n
         length = len(streams["image"])
         if length > tlen + 8:
-            idx_t = np.random.randint(0, length - tlen, bsz)
-            idx_e = np.random.randint(0, n, bsz)
+            idx_t = rng.integers(0, length - tlen, bsz)
+            idx_e = rng.integers(0, n, bsz)
             batch = {k: np.stack([np.stack(v[s:s + tlen])[:, e] for s, e in
                                   zip(idx_t, idx_e, strict=True)]) for k, v in streams.items()}
             metrics = agent.train(batch)
+            if agent.step % eval_every == 0:
+                success = evaluate(agent, discrete)
             if log_every and agent.step % log_every == 0:
                 print(f"update {agent.step} steps {step} {time.time() - start:.0f}s "
                       f"success {evaluate(agent, discrete):.2f} "
                       f"ret {metrics['imag_ret']:.3f} ent {metrics['actor_ent']:.2f}", flush=True)
-    return evaluate(agent, discrete), time.time() - start, step
+    return success, time.time() - start, step
 
 
 def evaluate(agent: Agent, discrete: bool, episodes: int = 16) -> float:

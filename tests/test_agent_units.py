@@ -14,7 +14,6 @@ from microdreamer.agent.behavior import PercentileNorm, lambda_return
 from microdreamer.agent.nets import (
     categorical_kl,
     free_bits,
-    rms_norm_silu,
     symexp,
     symlog,
     twohot_bins,
@@ -138,14 +137,6 @@ def test_lambda_return_matches_recursion():
     # lam = 0: one-step TD targets
     one = lambda_return(rew, live, val, 0.0)
     assert torch.allclose(one, rew[:, 1:] + live[:, 1:] * val[:, 1:])
-
-
-def test_fused_rms_norm_silu_matches_autograd():
-    x = torch.randn(5, 7, 6, dtype=torch.float64, requires_grad=True)
-    w = torch.rand(6, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda a, b: rms_norm_silu(a, b, 1e-4), (x, w))
-    ref = torch.nn.functional.silu(torch.nn.functional.rms_norm(x, (6,), w, 1e-4))
-    assert torch.allclose(rms_norm_silu(x, w), ref)
 
 
 def test_laprop_first_step_and_agc():

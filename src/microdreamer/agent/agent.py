@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import kernels
 from .behavior import Actor, Critic, PercentileNorm, lambda_return
 from .nets import twohot_loss, twohot_mean
 from .optim import LaProp
@@ -89,6 +90,7 @@ class Agent:
         self._amp = self._amp_dtype(cfg.amp)
         if self.device.type == "cpu" and cfg.cpu_keep_memory:
             keep_freed_memory()
+        kernels.use_compiled(cfg.fused_norm)
         self._scaler = torch.amp.GradScaler("cuda") if self._amp == torch.float16 else None
         if cfg.compile:
             self.wm.encoder.compile()

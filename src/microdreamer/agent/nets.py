@@ -12,6 +12,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .kernels import rms_norm_silu
+
 
 # --------------------------------------------------------------------------- transforms
 def symlog(x: torch.Tensor) -> torch.Tensor:
@@ -109,39 +111,6 @@ def init_linear_(weight: torch.Tensor, scale: float = 1.0) -> None:
     nn.init.trunc_normal_(weight, 0.0, std, -2 * std, 2 * std)
 
 
-class _RMSNormSiLU(torch.autograd.Function):
-    """silu(rms_norm(x) * w) over the last axis with a hand-written backward.
-
-    Autograd's decomposed RMSNorm makes ~20 full passes over the activations; on the
-    large conv feature maps that cost more than the convs themselves (profiled: 3x slower
-    on CPU). This version saves the normalised input and does ~8 passes.
-    """
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor, w: torch.Tensor, eps: float) -> torch.Tensor:
-        c = x.shape[-1]
-        r = torch.linalg.vector_norm(x, 2, -1, keepdim=True).square_().div_(c).add_(eps)
-        r = r.rsqrt_()
-        n = x * r
-        ctx.save_for_backward(n, r, w)
-        return F.silu(n * w)
-
-    @staticmethod
-    def backward(ctx, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, None]:
-        n, r, w = ctx.saved_tensors
-        c = n.shape[-1]
-        gu = torch.ops.aten.silu_backward(g, n * w)
-        gw = torch.linalg.vecdot(gu.reshape(-1, c), n.reshape(-1, c), dim=0)
-        gn = gu.mul_(w)
-        m = torch.linalg.vecdot(gn, n, dim=-1).unsqueeze(-1).div_(c)
-        return gn.addcmul_(n, m, value=-1).mul_(r), gw, None
-
-
-def rms_norm_silu(x: torch.Tensor, weight: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
-    """Fused ``silu(rms_norm(x, weight))`` over the last axis."""
-    return _RMSNormSiLU.apply(x, weight.to(x.dtype), eps)
-
-
 class Norm(nn.Module):
     """RMSNorm or LayerNorm over the last axis (the current code uses RMS with a scale)."""
 
@@ -158,6 +127,12 @@ class Norm(nn.Module):
             return F.rms_norm(x, (self.dim,), w, self.eps)
         return F.layer_norm(x, (self.dim,), w, self.bias.to(x.dtype), self.eps)
 
+    def silu(self, x: torch.Tensor) -> torch.Tensor:
+        """``silu(self(x))``, fused for RMSNorm."""
+        if self.kind == "rms":
+            return rms_norm_silu(x, self.weight, self.eps)
+        return F.silu(self(x))
+
 
 class NormAct(nn.Module):
     """Norm over the last axis followed by SiLU (fused for RMSNorm)."""
@@ -167,9 +142,7 @@ class NormAct(nn.Module):
         self.norm = Norm(dim, kind, eps)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.norm.kind == "rms":
-            return rms_norm_silu(x, self.norm.weight, self.norm.eps)
-        return F.silu(self.norm(x))
+        return self.norm.silu(x)
 
 
 class ChannelNormAct(NormAct):

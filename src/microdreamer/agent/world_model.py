@@ -205,11 +205,11 @@ class RSSM(nn.Module):
         n = deter.shape[0]
         if self.kind == "block":
             x = torch.cat([self.in_deter(deter), self.in_stoch(stoch), act_in], -1)
-            x = F.silu(self.hid_norm(self.hid_x(x) + self.hid_d(deter)))
+            x = self.hid_norm.silu(self.hid_x(x) + self.hid_d(deter))
             gates = self.gru(x).view(n, self.blocks, 3, -1)
             reset, cand, update = (gates[:, :, i].reshape(n, -1) for i in range(3))
         else:
-            x = F.silu(self.in_norm(self.in_stoch(stoch) + act_in))
+            x = self.in_norm.silu(self.in_stoch(stoch) + act_in)
             gates = self.gru_norm(self.gru_x(x) + self.gru_d(deter))
             reset, cand, update = gates.chunk(3, -1)
         reset = torch.sigmoid(reset)
@@ -225,7 +225,7 @@ class RSSM(nn.Module):
 
     def post_logp(self, deter: torch.Tensor, emb_in: torch.Tensor) -> torch.Tensor:
         """Posterior log-probs (N, S, C) with unimix."""
-        x = F.silu(self.post_norm(self.post_d(deter) + emb_in))
+        x = self.post_norm.silu(self.post_d(deter) + emb_in)
         logits = self.post_out(x).float()
         return unimix_logits(logits.view(deter.shape[0], -1, self.cfg.classes),
                              self.cfg.unimix)
