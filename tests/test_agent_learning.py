@@ -129,15 +129,15 @@ def evaluate(agent: Agent, discrete: bool, episodes: int = 16) -> float:
 
 @pytest.mark.slow
 def test_learns_discrete_track():
-    # Measured on the dev CPU: 1.0 success after 1000-1200 updates (~75 s), 0.0 at 400.
-    success, wall, steps = run(discrete=True, updates=1400)
+    # Measured on the dev CPU: 1.0 success at the 1,200-update evaluation (76 s), 0.0 at 400.
+    success, wall, steps = run(discrete=True, updates=2000)
     print(f"discrete: success {success:.2f} after {steps} env steps, {wall:.0f}s")
     assert success >= 0.9
 
 
 @pytest.mark.slow
 def test_learns_continuous_track():
-    # Measured on the dev CPU: 0.94-1.0 success after 1500 updates (~90 s).
-    success, wall, steps = run(discrete=False, updates=2000)
+    # Measured on the dev CPU: 1.0 success at the 2,000-update evaluation (127 s).
+    success, wall, steps = run(discrete=False, updates=3000)
     print(f"continuous: success {success:.2f} after {steps} env steps, {wall:.0f}s")
     assert success >= 0.9

@@ -1,7 +1,7 @@
 # The default Maze-v0 size (4x4 cells) with the default run's agent settings (rec scale,
 # lr and ac_lr: default.yaml says why) and its ratio 128: longer episodes, more prefill.
 # (At ratio 64 the policy collapsed: entropy 0.27 and eval success 0.0 after 1,250 updates.)
-# About 50 min on 2 cores.
+# Reached 90% greedy success at 64,000 env steps (14,002 updates, ~70 min on 2 idle cores).
 env: microdreamer/Maze-v0
 env_kwargs:
   layout_kwargs: {cells: 4}
@@ -15,7 +15,7 @@ agent:
   ac_lr: 3.0e-5
   warmup: 0
 num_envs: 8
-total_steps: 40000
+total_steps: 64000
 train_ratio: 128
 prefill: 8000
 eval_every: 4000
