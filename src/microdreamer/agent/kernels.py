@@ -22,7 +22,6 @@ names the reason and the eager version is used from then on.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -63,13 +62,14 @@ def use_compiled(enabled: bool) -> None:
     _state["enabled"] = bool(enabled)
 
 
-def _compiled() -> tuple[Callable, Callable] | None:
+def _compiled_ready() -> bool:
+    """Whether the compiled kernels are on; wraps them with torch.compile on first use."""
     if not _state["enabled"]:
-        return None
+        return False
     if _state["fwd"] is None:
         _state["fwd"] = torch.compile(_forward_math, dynamic=True, fullgraph=True)
         _state["bwd"] = torch.compile(_backward_math, dynamic=True, fullgraph=True)
-    return _state["fwd"], _state["bwd"]
+    return True
 
 
 def _disable(err: Exception) -> None:
@@ -134,7 +134,7 @@ def rms_norm_silu(x: torch.Tensor, weight: torch.Tensor, eps: float = 1e-4) -> t
     w = weight.to(x.dtype)
     # inside a torch.compile'd update the outer compile fuses this op itself
     if (x.numel() >= COMPILE_MIN_NUMEL and not torch.compiler.is_compiling()
-            and _compiled() is not None):
+            and _compiled_ready()):
         c = x.shape[-1]
         flat = x.reshape(-1, c)  # a view for contiguous and channels_last-permuted maps
         try:
