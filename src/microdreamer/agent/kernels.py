@@ -8,9 +8,9 @@ map per layer at batch 16x64) that cost more than the convs themselves. Two vers
 * compiled: the same maths as two ``torch.compile``d functions (forward, backward), which
   inductor fuses into one or two kernels each, computing in float32 inside. Measured on the
   dev CPU (fwd+bwd, 1 thread, a training run on the other core): 3.3-4.1x faster than eager
-  on (1M, 32) maps, 1.7-3.4x on (512k, 64), 1.6-1.9x on (16k, 512), bf16 and float32; a
-  whole update at
-  sheeprl's S dimensions (2 threads) 1.16x in bf16 (1.83 -> 1.58 s), 1.07x in float32.
+  on (1M, 32) maps, 1.7-3.4x on (512k, 64), 1.6-1.9x on (16k, 512), bf16 and float32;
+  a whole update at sheeprl's S dimensions (2 threads) 1.16x in bf16 (1.83 -> 1.58 s),
+  1.07x in float32.
 
 The compiled version is used for tensors of at least :data:`COMPILE_MIN_NUMEL` elements
 once :func:`use_compiled` enabled it (the agent does, by ``AgentConfig.fused_norm``). It
