@@ -14,6 +14,7 @@ from microdreamer.agent.behavior import PercentileNorm, lambda_return
 from microdreamer.agent.nets import (
     categorical_kl,
     free_bits,
+    sample_onehot,
     symexp,
     symlog,
     twohot_bins,
@@ -72,6 +73,30 @@ def test_unimix():
     probs = unimix_logits(logits, 0.01).exp()
     assert torch.allclose(probs, torch.tensor([[0.9925, 0.0025, 0.0025, 0.0025]]), atol=1e-6)
     assert torch.allclose(unimix_logits(logits, 0.0).exp(), logits.softmax(-1))
+
+
+def test_sample_onehot_frequencies_and_straight_through():
+    torch.manual_seed(0)
+    probs = torch.tensor([0.5, 0.0025, 0.2, 0.2975, 0.0])
+    logp = torch.log(probs).expand(200_000, 2, 5)
+    sample = sample_onehot(logp)
+    assert torch.equal(sample.sum(-1), torch.ones(200_000, 2))
+    assert set(sample.unique().tolist()) == {0.0, 1.0}
+    freq = sample.mean(0)
+    # binomial standard error is at most 0.0012 here; the zero-probability class never hit
+    assert torch.allclose(freq, probs.expand(2, 5), atol=0.006), freq
+    assert float(freq[:, 4].max()) == 0.0
+    # straight-through: forward value is the one-hot, gradient is that of the probabilities
+    logits = torch.randn(3, 4, 6, requires_grad=True)
+    lp = torch.log_softmax(logits, -1)
+    st = sample_onehot(lp)
+    assert torch.allclose(st.detach().sum(-1), torch.ones(3, 4))
+    weights = torch.randn(3, 4, 6)
+    grad = torch.autograd.grad((st * weights).sum(), logits, retain_graph=True)[0]
+    ref = torch.autograd.grad((lp.exp() * weights).sum(), logits)[0]
+    assert torch.allclose(grad, ref, atol=1e-6)
+    with torch.no_grad():
+        assert sample_onehot(lp).grad_fn is None
 
 
 def test_kl_value_free_bits_and_balancing():

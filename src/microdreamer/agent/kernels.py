@@ -46,15 +46,19 @@ def _forward_math(x: torch.Tensor, w: torch.Tensor, eps: float
 
 def _backward_math(g: torch.Tensor, x: torch.Tensor, r: torch.Tensor, w: torch.Tensor
                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Input gradient and the float32 per-row terms of the weight gradient (sum over rows).
+
+    The row sum is left to aten: fused with the per-row reductions, inductor wrote a float32
+    copy of the map and then summed it slowly (1.4-2.5x slower on the conv maps in all).
+    """
     n = x.float() * r
     wf = w.float()
     u = n * wf
     s = torch.sigmoid(u)
     gu = g.float() * s * (1.0 + u * (1.0 - s))  # d silu(u) / du
-    gw = (gu * n).sum(0)
     gn = gu * wf
     m = (gn * n).mean(-1, keepdim=True)
-    return ((gn - n * m) * r).to(x.dtype), gw.to(w.dtype)
+    return ((gn - n * m) * r).to(x.dtype), gu * n
 
 
 def use_compiled(enabled: bool) -> None:
@@ -96,14 +100,15 @@ class _CompiledRMSNormSiLU(torch.autograd.Function):
     def backward(ctx, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, None]:
         x, r, w = ctx.saved_tensors
         g = g.detach().contiguous()
+        gx = None
         if _state["enabled"]:
             try:
-                gx, gw = _state["bwd"](g, x, r, w)
-                return gx, gw, None
+                gx, gw_rows = _state["bwd"](g, x, r, w)
             except Exception as err:  # noqa: BLE001 - a compile failure falls back to eager
                 _disable(err)
-        gx, gw = _backward_math(g, x, r, w)
-        return gx, gw, None
+        if gx is None:
+            gx, gw_rows = _backward_math(g, x, r, w)
+        return gx, gw_rows.sum(0).to(w.dtype), None
 
 
 class _EagerRMSNormSiLU(torch.autograd.Function):
