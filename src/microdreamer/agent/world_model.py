@@ -275,7 +275,15 @@ class WorldModel(nn.Module):
 
     @staticmethod
     def feat(deter: torch.Tensor, stoch: torch.Tensor) -> torch.Tensor:
-        """Model state features [h, z]."""
+        """Model state features [h, z], in the autocast dtype when autocast is on.
+
+        Every consumer is a linear layer that autocast would cast to; casting once here
+        saves a cast per head (four heads read the 16k imagined states of an update).
+        """
+        device = deter.device.type
+        if torch.is_autocast_enabled(device):
+            dtype = torch.get_autocast_dtype(device)
+            deter, stoch = deter.to(dtype), stoch.to(dtype)
         return torch.cat([deter, stoch], -1)
 
     def loss(self, obs: dict[str, torch.Tensor], action: torch.Tensor, reward: torch.Tensor,
