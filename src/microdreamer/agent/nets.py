@@ -159,12 +159,26 @@ class ChannelNormAct(NormAct):
         return super().forward(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
 
 
+class Linear(nn.Linear):
+    """``nn.Linear`` that can defer its weight gradient over an unrolled loop.
+
+    See :func:`~.loopgrad.deferred_weight_grads`, which sets :attr:`deferred`.
+    """
+
+    deferred = None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.deferred is not None:
+            return self.deferred(x)
+        return super().forward(x)
+
+
 class Dense(nn.Module):
     """Linear -> Norm -> SiLU."""
 
     def __init__(self, inp: int, out: int, norm: str = "rms") -> None:
         super().__init__()
-        self.linear = nn.Linear(inp, out, bias=False)
+        self.linear = Linear(inp, out, bias=False)
         init_linear_(self.linear.weight)
         self.act = NormAct(out, norm)
 
@@ -193,7 +207,12 @@ class MLP(nn.Module):
 
 
 class BlockLinear(nn.Module):
-    """Block-diagonal linear map with ``groups`` independent blocks: (N, in) -> (N, out)."""
+    """Block-diagonal linear map with ``groups`` independent blocks: (N, in) -> (N, out).
+
+    Like :class:`Linear`, it can defer its weight gradient over an unrolled loop.
+    """
+
+    deferred = None
 
     def __init__(self, inp: int, out: int, groups: int, bias: bool = True) -> None:
         super().__init__()
@@ -203,6 +222,8 @@ class BlockLinear(nn.Module):
         self.bias = nn.Parameter(torch.zeros(out)) if bias else None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.deferred is not None:
+            return self.deferred(x)
         n = x.shape[0]
         x = x.view(n, self.groups, -1).transpose(0, 1)  # (g, N, in/g)
         y = torch.bmm(x, self.weight).transpose(0, 1).reshape(n, -1)

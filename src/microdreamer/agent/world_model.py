@@ -8,12 +8,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .loopgrad import deferred_weight_grads
 from .nets import (
     MLP,
     BlockLinear,
     ConvDecoder,
     ConvEncoder,
     Dense,
+    Linear,
     Norm,
     categorical_kl,
     free_bits,
@@ -160,30 +162,30 @@ class RSSM(nn.Module):
             self.in_act = Dense(act_dim, h, cfg.norm)
             # The reference feeds every block [its deter slice, shared inputs]; that equals a
             # dense map of the shared inputs plus a block-diagonal map of deter.
-            self.hid_x = nn.Linear(3 * h, d)
+            self.hid_x = Linear(3 * h, d)
             init_linear_(self.hid_x.weight)
             nn.init.zeros_(self.hid_x.bias)
             self.hid_d = BlockLinear(d, d, g, bias=False)
             self.hid_norm = Norm(d, cfg.norm)
             self.gru = BlockLinear(d, 3 * d, g)
         else:
-            self.in_stoch = nn.Linear(s * c, h, bias=False)
-            self.in_act = nn.Linear(act_dim, h, bias=False)
+            self.in_stoch = Linear(s * c, h, bias=False)
+            self.in_act = Linear(act_dim, h, bias=False)
             for lin in (self.in_stoch, self.in_act):
                 init_linear_(lin.weight)
             self.in_norm = Norm(h, "layer")
-            self.gru_x = nn.Linear(h, 3 * d, bias=False)
-            self.gru_d = nn.Linear(d, 3 * d, bias=False)
+            self.gru_x = Linear(h, 3 * d, bias=False)
+            self.gru_d = Linear(d, 3 * d, bias=False)
             for lin in (self.gru_x, self.gru_d):
                 init_linear_(lin.weight)
             self.gru_norm = Norm(3 * d, "layer")
         self.prior_net = MLP(d, h, 1, out=s * c, norm=cfg.norm)
-        self.post_d = nn.Linear(d, h, bias=False)
-        self.post_e = nn.Linear(embed_dim, h, bias=False)
+        self.post_d = Linear(d, h, bias=False)
+        self.post_e = Linear(embed_dim, h, bias=False)
         for lin in (self.post_d, self.post_e):
             init_linear_(lin.weight)
         self.post_norm = Norm(h, cfg.norm)
-        self.post_out = nn.Linear(h, s * c)
+        self.post_out = Linear(h, s * c)
         init_linear_(self.post_out.weight)
         nn.init.zeros_(self.post_out.bias)
 
@@ -234,6 +236,15 @@ class RSSM(nn.Module):
         """Straight-through one-hot sample, flattened to (..., S*C)."""
         return sample_onehot(logp).flatten(-2)
 
+    def loop_layers(self) -> list[nn.Module]:
+        """The linear layers run once per step of :meth:`observe` (inputs projected
+        outside the loop excluded)."""
+        post = [self.post_d, self.post_out]
+        if self.kind == "block":
+            return [self.in_deter.linear, self.in_stoch.linear, self.hid_x, self.hid_d,
+                    self.gru] + post
+        return [self.in_stoch, self.gru_x, self.gru_d] + post
+
     # -- sequences
     def observe(self, emb_in: torch.Tensor, act_in: torch.Tensor, is_first: torch.Tensor,
                 deter: torch.Tensor, stoch: torch.Tensor
@@ -241,14 +252,15 @@ class RSSM(nn.Module):
         """Filter a (B, T) sequence; returns deters (B,T,D), stochs (B,T,SC), post logp."""
         keep = (~is_first).to(deter.dtype).unsqueeze(-1)  # (B, T, 1)
         deters, stochs, logps = [], [], []
-        for t in range(emb_in.shape[1]):
-            k = keep[:, t]
-            deter = self.core(deter * k, stoch * k, act_in[:, t])
-            logp = self.post_logp(deter, emb_in[:, t])
-            stoch = self.sample(logp)
-            deters.append(deter)
-            stochs.append(stoch)
-            logps.append(logp)
+        with deferred_weight_grads(self.loop_layers()):
+            for t in range(emb_in.shape[1]):
+                k = keep[:, t]
+                deter = self.core(deter * k, stoch * k, act_in[:, t])
+                logp = self.post_logp(deter, emb_in[:, t])
+                stoch = self.sample(logp)
+                deters.append(deter)
+                stochs.append(stoch)
+                logps.append(logp)
         return torch.stack(deters, 1), torch.stack(stochs, 1), torch.stack(logps, 1)
 
     def img_step(self, deter: torch.Tensor, stoch: torch.Tensor, act_in: torch.Tensor

@@ -1,0 +1,125 @@
+"""Weight gradients of an unrolled recurrent loop, computed once instead of once per step.
+
+Filtering a (16, 64) replay batch runs the RSSM's layers 64 times on 16 rows each. Autograd
+then computes and sums 64 full-size weight gradients per layer, which at sheeprl's S
+dimensions (2.5M recurrent weights) moved ~1.3 GB through memory per update and made the
+loop's backward 2x its forward. Within :func:`deferred_weight_grads` a layer instead keeps
+each step's input and output gradient and computes its weight gradient in one matrix product
+over all steps when the backward pass has finished the loop (the same sum, accumulated in
+float32 inside the product rather than step by step in the weight's dtype).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterable, Iterator
+
+import torch
+from torch import nn
+
+
+class _Deferred:
+    """One layer during one loop: its compute-dtype weights and the steps' (input, grad)."""
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor | None,
+                 groups: int | None) -> None:
+        device = weight.device.type
+        self.dtype = (torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device)
+                      else weight.dtype)
+        self.weight, self.bias, self.groups = weight, bias, groups
+        self.w = weight.detach().to(self.dtype)
+        self.b = None if bias is None else bias.detach().to(self.dtype)
+        self.inputs: list[torch.Tensor] = []
+        self.grads: list[torch.Tensor] = []
+        # every step takes this token as an input, so autograd runs _Collect.backward
+        # only once all steps' backward calls have delivered their pairs
+        self.token = _Collect.apply(weight, bias, self)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return _Step.apply(x, self.token, self)
+
+    def product(self, x: torch.Tensor) -> torch.Tensor:
+        """The layer's map without bias, block-diagonal when grouped."""
+        if self.groups is None:
+            return x @ self.w.t()
+        return self._blocks(x, self.w)
+
+    def input_grad(self, g: torch.Tensor) -> torch.Tensor:
+        """Gradient of :meth:`product` with respect to its input."""
+        if self.groups is None:
+            return g @ self.w
+        return self._blocks(g, self.w.transpose(1, 2))
+
+    def _blocks(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        n = x.shape[0]
+        y = torch.bmm(x.view(n, self.groups, -1).transpose(0, 1), w)
+        return y.transpose(0, 1).reshape(n, -1)
+
+
+class _Collect(torch.autograd.Function):
+    """weight, bias -> token; backward: the weight and bias gradients of all steps."""
+
+    @staticmethod
+    def forward(ctx, weight: torch.Tensor, bias: torch.Tensor | None, state: _Deferred
+                ) -> torch.Tensor:
+        ctx.state = state
+        return weight.new_zeros(())
+
+    @staticmethod
+    def backward(ctx, _: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        st: _Deferred = ctx.state
+        if not st.inputs:
+            return None, None, None
+        x, g = torch.cat(st.inputs), torch.cat(st.grads)
+        st.inputs, st.grads = [], []
+        if st.groups is None:
+            gw = g.t() @ x
+        else:
+            n = x.shape[0]
+            xb = x.view(n, st.groups, -1).transpose(0, 1)
+            gb = g.view(n, st.groups, -1).transpose(0, 1)
+            gw = torch.bmm(xb.transpose(1, 2), gb)
+        gbias = None if st.bias is None else g.sum(0).to(st.bias.dtype)
+        return gw.to(st.weight.dtype), gbias, None
+
+
+class _Step(torch.autograd.Function):
+    """One step's layer output; backward returns only the input gradient."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, token: torch.Tensor, state: _Deferred) -> torch.Tensor:
+        xl = x.to(state.dtype)
+        y = state.product(xl)
+        if state.b is not None:
+            y = y + state.b
+        ctx.save_for_backward(xl)
+        ctx.state, ctx.in_dtype = state, x.dtype
+        return y
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, None]:
+        (xl,) = ctx.saved_tensors
+        st: _Deferred = ctx.state
+        g = g.to(st.dtype)
+        st.inputs.append(xl)
+        st.grads.append(g)
+        gx = st.input_grad(g).to(ctx.in_dtype)
+        return gx, g.new_zeros(()), None
+
+
+@contextlib.contextmanager
+def deferred_weight_grads(layers: Iterable[nn.Module]) -> Iterator[None]:
+    """Within the block, ``layers`` (:class:`~.nets.Linear`, :class:`~.nets.BlockLinear`)
+    defer their weight gradients to one product over all their calls.
+
+    A no-op without gradients (no_grad, frozen weights) and inside ``torch.compile``.
+    """
+    active = torch.is_grad_enabled() and not torch.compiler.is_compiling()
+    layers = [m for m in layers if active and m.weight.requires_grad]
+    for m in layers:
+        m.deferred = _Deferred(m.weight, m.bias, getattr(m, "groups", None))
+    try:
+        yield
+    finally:
+        for m in layers:
+            m.deferred = None
