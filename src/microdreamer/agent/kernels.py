@@ -1,8 +1,9 @@
-"""Fused ``silu(rms_norm(x) * w)``: the agent's hottest elementwise op, with its backward.
+"""Fused kernels for the update's hottest elementwise work, each with its backward.
 
-Every dense and conv layer of the reference ends in RMSNorm + SiLU. Autograd's decomposed
-version makes ~20 passes over the activations; on the conv feature maps (a 1024x32x32x32
-map per layer at batch 16x64) that cost more than the convs themselves. Two versions:
+``rms_norm_silu``: every dense and conv layer of the reference ends in RMSNorm + SiLU.
+Autograd's decomposed version makes ~20 passes over the activations; on the conv feature
+maps (a 1024x32x32x32 map per layer at batch 16x64) that cost more than the convs
+themselves. Two versions:
 
 * eager: an autograd function with a hand-written backward (~8 passes), always available;
 * compiled: the same maths as two ``torch.compile``d functions (forward, backward), which
@@ -12,11 +13,15 @@ map per layer at batch 16x64) that cost more than the convs themselves. Two vers
   a whole update at sheeprl's S dimensions (2 threads) 1.16x in bf16 (1.83 -> 1.58 s),
   1.07x in float32.
 
-The compiled version is used for tensors of at least :data:`COMPILE_MIN_NUMEL` elements
-once :func:`use_compiled` enabled it (the agent does, by ``AgentConfig.fused_norm``). It
-compiles on first use (a few seconds per dtype; shapes are dynamic) and needs what
-inductor needs (a C++ compiler on CPU, Triton on CUDA); if compiling fails, a warning
-names the reason and the eager version is used from then on.
+``image_mse``: the decoder's per-sample squared error against the uint8 image, without
+materialising the float target (autograd's version: 104 ms forward and backward on a
+1024x64x64x3 batch, 2 threads).
+
+The compiled versions are used for tensors of at least :data:`COMPILE_MIN_NUMEL` elements
+once :func:`use_compiled` enabled them (the agent does, by ``AgentConfig.fused_norm``). They
+compile on first use (a few seconds per dtype; shapes are dynamic) and need what inductor
+needs (a C++ compiler on CPU, Triton on CUDA); if compiling fails, a warning names the
+reason and the eager versions are used from then on.
 """
 
 from __future__ import annotations
@@ -34,7 +39,8 @@ import torch.nn.functional as F
 # a policy step (one env) would need a compile of its own.
 COMPILE_MIN_NUMEL = 1 << 20
 
-_state: dict[str, object] = {"enabled": False, "fwd": None, "bwd": None}
+_state: dict[str, object] = {"enabled": False, "fwd": None, "bwd": None,
+                             "mse_fwd": None, "mse_bwd": None}
 
 
 def _forward_math(x: torch.Tensor, w: torch.Tensor, eps: float
@@ -71,15 +77,16 @@ def _compiled_ready() -> bool:
     if not _state["enabled"]:
         return False
     if _state["fwd"] is None:
-        _state["fwd"] = torch.compile(_forward_math, dynamic=True, fullgraph=True)
-        _state["bwd"] = torch.compile(_backward_math, dynamic=True, fullgraph=True)
+        for key, fn in (("fwd", _forward_math), ("bwd", _backward_math),
+                        ("mse_fwd", _mse_forward_math), ("mse_bwd", _mse_backward_math)):
+            _state[key] = torch.compile(fn, dynamic=True, fullgraph=True)
     return True
 
 
 def _disable(err: Exception) -> None:
     reason = " ".join(str(err).split())[:300]
-    warnings.warn(f"the compiled RMSNorm+SiLU kernel failed ({type(err).__name__}: {reason}); "
-                  "using the eager version from now on. Set AgentConfig.fused_norm=False to "
+    warnings.warn(f"a compiled kernel failed ({type(err).__name__}: {reason}); "
+                  "using the eager versions from now on. Set AgentConfig.fused_norm=False to "
                   "skip the attempt.", RuntimeWarning, stacklevel=3)
     _state["enabled"] = False
 
@@ -147,3 +154,55 @@ def rms_norm_silu(x: torch.Tensor, weight: torch.Tensor, eps: float = 1e-4) -> t
         except Exception as err:  # noqa: BLE001 - any compile failure falls back to eager
             _disable(err)
     return _EagerRMSNormSiLU.apply(x, w, eps)
+
+
+def _mse_forward_math(pred: torch.Tensor, img: torch.Tensor) -> torch.Tensor:
+    d = pred.float() - (img.float() / 255.0 - 0.5)
+    return d.square().sum(-1)
+
+
+def _mse_backward_math(g: torch.Tensor, pred: torch.Tensor, img: torch.Tensor
+                       ) -> torch.Tensor:
+    d = pred.float() - (img.float() / 255.0 - 0.5)
+    return (2.0 * g.unsqueeze(-1) * d).to(pred.dtype)
+
+
+class _ImageMSE(torch.autograd.Function):
+    """(N, D) prediction and uint8 image -> (N,) summed squared error; saves both inputs."""
+
+    @staticmethod
+    def forward(ctx, pred: torch.Tensor, img: torch.Tensor, compiled: bool) -> torch.Tensor:
+        pred = pred.detach()
+        ctx.save_for_backward(pred, img)
+        ctx.compiled = compiled
+        fwd = _state["mse_fwd"] if compiled else _mse_forward_math
+        return fwd(pred, img)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor) -> tuple[torch.Tensor, None, None]:
+        pred, img = ctx.saved_tensors
+        g = g.detach().float().contiguous()
+        if ctx.compiled and _state["enabled"]:
+            try:
+                return _state["mse_bwd"](g, pred, img), None, None
+            except Exception as err:  # noqa: BLE001 - a compile failure falls back to eager
+                _disable(err)
+        return _mse_backward_math(g, pred, img), None, None
+
+
+def image_mse(pred: torch.Tensor, img: torch.Tensor) -> torch.Tensor:
+    """Per-sample ``sum((pred - (img / 255 - 0.5))**2)``: pred (N, ...) in [-0.5, 0.5] pixel
+    units (any float dtype), img of the same shape, uint8 (or float in [0, 255]); returns
+    float32 (N,)."""
+    if pred.shape != img.shape:
+        raise ValueError(f"prediction {tuple(pred.shape)} and image {tuple(img.shape)} differ")
+    n = pred.shape[0]
+    pred, img = pred.reshape(n, -1), img.reshape(n, -1)
+    compiled = (pred.numel() >= COMPILE_MIN_NUMEL and not torch.compiler.is_compiling()
+                and _compiled_ready())
+    if compiled:
+        try:
+            return _ImageMSE.apply(pred, img, True)
+        except Exception as err:  # noqa: BLE001 - any compile failure falls back to eager
+            _disable(err)
+    return _ImageMSE.apply(pred, img, False)

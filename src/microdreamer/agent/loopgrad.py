@@ -17,15 +17,15 @@ from collections.abc import Iterable, Iterator
 import torch
 from torch import nn
 
+from .runtime import autocast_dtype
+
 
 class _Deferred:
     """One layer during one loop: its compute-dtype weights and the steps' (input, grad)."""
 
     def __init__(self, weight: torch.Tensor, bias: torch.Tensor | None,
                  groups: int | None) -> None:
-        device = weight.device.type
-        self.dtype = (torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device)
-                      else weight.dtype)
+        self.dtype = autocast_dtype(weight.device.type) or weight.dtype
         self.weight, self.bias, self.groups = weight, bias, groups
         self.w = weight.detach().to(self.dtype)
         self.b = None if bias is None else bias.detach().to(self.dtype)

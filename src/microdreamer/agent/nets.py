@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .kernels import rms_norm_silu
+from .runtime import autocast_dtype
 
 
 # --------------------------------------------------------------------------- transforms
@@ -260,8 +261,10 @@ class ConvEncoder(nn.Module):
     def forward(self, img: torch.Tensor) -> torch.Tensor:
         """img: (N, H, W, C) uint8 or float in [0, 255]."""
         # NHWC -> NCHW as a view: the result is channels_last in memory, which the
-        # oneDNN convs prefer on CPU.
-        x = img.permute(0, 3, 1, 2).float() / 255.0 - 0.5
+        # oneDNN convs prefer on CPU. Scaled in the autocast dtype, which the conv casts
+        # to anyway: 2-byte passes instead of float32 ones (34 -> 5 ms per 1024 images).
+        dtype = autocast_dtype(img.device.type) or torch.float32
+        x = img.permute(0, 3, 1, 2).to(dtype).mul(1.0 / 255.0).sub_(0.5)
         return self.net(x).flatten(1)
 
 

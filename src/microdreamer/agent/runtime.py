@@ -1,4 +1,4 @@
-"""CPU run-time settings of the agent: allocator behaviour and native bf16 support."""
+"""Run-time settings and facts of the agent: allocator behaviour, bf16 support, autocast."""
 
 from __future__ import annotations
 
@@ -41,3 +41,10 @@ def cpu_bf16_supported() -> bool:
     cpu = getattr(torch, "cpu", None)
     checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
     return any(bool(getattr(cpu, name, lambda: False)()) for name in checks)
+
+
+def autocast_dtype(device_type: str) -> torch.dtype | None:
+    """The dtype autocast computes in on ``device_type`` now, or None when it is off."""
+    if torch.is_autocast_enabled(device_type):
+        return torch.get_autocast_dtype(device_type)
+    return None

@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .kernels import image_mse
 from .loopgrad import deferred_weight_grads
 from .nets import (
     MLP,
@@ -28,6 +29,7 @@ from .nets import (
     unimix_logits,
 )
 from .presets import AgentConfig
+from .runtime import autocast_dtype
 
 
 def split_obs_keys(obs_space: gym.spaces.Dict) -> tuple[list[str], list[str]]:
@@ -116,11 +118,9 @@ class MultiDecoder(nn.Module):
         """Summed reconstruction loss per sample: feat (N, F) -> (N,)."""
         total = torch.zeros(feat.shape[0], device=feat.device)
         if self.cnn is not None:
-            pred = self.cnn(feat).float()
             imgs = [obs[k] for k in self.img_keys]
             img = imgs[0] if len(imgs) == 1 else torch.cat(imgs, -1)
-            target = img.float() / 255.0 - 0.5
-            total = total + (pred - target).square().flatten(1).sum(-1)
+            total = total + image_mse(self.cnn(feat), img)
         if self.mlp is not None:
             pred = self.mlp(feat).float()
             target = symlog(torch.cat([obs[k].float() for k in self.vec_keys], -1))
@@ -292,9 +292,8 @@ class WorldModel(nn.Module):
         Every consumer is a linear layer that autocast would cast to; casting once here
         saves a cast per head (four heads read the 16k imagined states of an update).
         """
-        device = deter.device.type
-        if torch.is_autocast_enabled(device):
-            dtype = torch.get_autocast_dtype(device)
+        dtype = autocast_dtype(deter.device.type)
+        if dtype is not None:
             deter, stoch = deter.to(dtype), stoch.to(dtype)
         return torch.cat([deter, stoch], -1)
 
