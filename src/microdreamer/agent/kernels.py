@@ -31,13 +31,14 @@ import warnings
 import torch
 import torch.nn.functional as F
 
-# Only large tensors take the compiled kernel. Its shapes are dynamic, so inductor cannot
+# Only large tensors take the compiled kernels. Their shapes are dynamic, so inductor cannot
 # size its OpenMP regions and runs every call in parallel; when other processes share the
 # cores (env workers, a second run) each region's barrier waits for a descheduled thread:
-# measured on 2 busy cores, a 1e5-element model went from 0.15 to 5.3 s per update. Eager
-# ops stay single-threaded on small tensors. Small calls also gain little from fusion, and
-# a policy step (one env) would need a compile of its own.
-COMPILE_MIN_NUMEL = 1 << 20
+# measured on 2 busy cores, a model with 1e5-element activations went from 0.15 to 5.3 s
+# per update. Eager ops stay single-threaded on small tensors. Small calls also gain little
+# from fusion, and a policy step (one env) would need a compile of its own. 2^19 takes in
+# the (1024, 512) imagination activations of sheeprl's S size (float32 update -2%).
+COMPILE_MIN_NUMEL = 1 << 19
 
 _state: dict[str, object] = {"enabled": False, "fwd": None, "bwd": None,
                              "mse_fwd": None, "mse_bwd": None}

@@ -250,13 +250,15 @@ class RSSM(nn.Module):
                 deter: torch.Tensor, stoch: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Filter a (B, T) sequence; returns deters (B,T,D), stochs (B,T,SC), post logp."""
-        keep = (~is_first).to(deter.dtype).unsqueeze(-1)  # (B, T, 1)
+        keep = (~is_first).to(deter.dtype).unsqueeze(-1).unbind(1)  # T x (B, 1)
+        # unbind, not [:, t]: each indexed step's backward would add a full-size zero
+        # gradient of the whole sequence
+        emb_steps, act_steps = emb_in.unbind(1), act_in.unbind(1)
         deters, stochs, logps = [], [], []
         with deferred_weight_grads(self.loop_layers()):
-            for t in range(emb_in.shape[1]):
-                k = keep[:, t]
-                deter = self.core(deter * k, stoch * k, act_in[:, t])
-                logp = self.post_logp(deter, emb_in[:, t])
+            for k, act_t, emb_t in zip(keep, act_steps, emb_steps, strict=True):
+                deter = self.core(deter * k, stoch * k, act_t)
+                logp = self.post_logp(deter, emb_t)
                 stoch = self.sample(logp)
                 deters.append(deter)
                 stochs.append(stoch)
