@@ -12,6 +12,11 @@ import torch
 from microdreamer.agent import PRESETS, Agent, AgentConfig
 from microdreamer.agent.behavior import PercentileNorm, lambda_return
 from microdreamer.agent.nets import (
+    BottleneckConv2d,
+    BottleneckConvTranspose2d,
+    ConvDecoder,
+    ConvEncoder,
+    _GemmWeightGradConv,
     categorical_kl,
     free_bits,
     sample_onehot,
@@ -344,3 +349,57 @@ def test_unsupported_precision_is_a_clear_error():
 
 def test_keep_freed_memory_is_idempotent():
     assert keep_freed_memory() == keep_freed_memory()
+
+
+@pytest.mark.parametrize("transposed", [False, True])
+@pytest.mark.parametrize("kernel", [3, 4, 5])
+def test_gemm_weight_grad_conv_equals_autograd(kernel, transposed):
+    torch.manual_seed(0)
+    pad, outpad = (kernel - 1) // 2, (kernel % 2 if transposed else 0)
+    cin, cout = 5, 7
+    x = torch.randn(3, cin, 4, 4, dtype=torch.float64, requires_grad=True)
+    shape = (cin, cout, kernel, kernel) if transposed else (cout, cin, kernel, kernel)
+    w = torch.randn(*shape, dtype=torch.float64, requires_grad=True)
+    if transposed:
+        ref = torch.nn.functional.conv_transpose2d(x, w, None, 2, pad, outpad)
+    else:
+        ref = torch.nn.functional.conv2d(x, w, None, 2, pad)
+    g = torch.randn_like(ref)
+    rx, rw = torch.autograd.grad(ref, [x, w], g)
+    out = _GemmWeightGradConv.apply(x, w, transposed, pad, outpad)
+    gx, gw = torch.autograd.grad(out, [x, w], g)
+    torch.testing.assert_close(out, ref)
+    torch.testing.assert_close(gx, rx)
+    torch.testing.assert_close(gw, rw)
+
+
+def test_bottleneck_convs_in_bf16_match_onednn():
+    enc = ConvEncoder(3, 64, 8, (1, 2, 4, 8))
+    dec = ConvDecoder(40, 3, 64, 8, (1, 2, 4, 8))
+    assert isinstance(enc.net[6], BottleneckConv2d)
+    assert isinstance(dec.net[0], BottleneckConvTranspose2d)
+    assert sum(isinstance(m, (BottleneckConv2d, BottleneckConvTranspose2d))
+               for m in [*enc.modules(), *dec.modules()]) == 2
+    if not cpu_bf16_supported():
+        pytest.skip("this CPU has no native bf16")
+    torch.manual_seed(0)
+    f = torch.nn.functional
+    for conv, reference in [
+            (BottleneckConv2d(16, 32, 4, 2, 1, bias=False),
+             lambda x, w: f.conv2d(x, w, None, 2, 1)),
+            (BottleneckConvTranspose2d(32, 16, 4, 2, 1, bias=False),
+             lambda x, w: f.conv_transpose2d(x, w, None, 2, 1))]:
+        x = torch.randn(64, conv.in_channels, 8, 8).contiguous(
+            memory_format=torch.channels_last).requires_grad_()
+        g = torch.randn_like(reference(x, conv.weight))
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            got = conv(x)
+            ref = reference(x, conv.weight)
+        assert got.dtype == ref.dtype == torch.bfloat16
+        assert got.grad_fn.name().endswith("_GemmWeightGradConvBackward")
+        grads = torch.autograd.grad(got, [x, conv.weight], g)
+        ref_grads = torch.autograd.grad(ref, [x, conv.weight], g)
+        torch.testing.assert_close(got.float(), ref.float())
+        for a, b in zip(grads, ref_grads, strict=True):
+            assert a.dtype == b.dtype
+            assert float((a - b).abs().max() / b.abs().max()) < 0.02
