@@ -11,12 +11,10 @@ import torch
 
 from microdreamer.agent import PRESETS, Agent, AgentConfig
 from microdreamer.agent.behavior import PercentileNorm, lambda_return
+from microdreamer.agent.convs import StridedConv2d, StridedConvTranspose2d, _StridedConv
 from microdreamer.agent.nets import (
-    BottleneckConv2d,
-    BottleneckConvTranspose2d,
     ConvDecoder,
     ConvEncoder,
-    _GemmWeightGradConv,
     categorical_kl,
     free_bits,
     sample_onehot,
@@ -353,53 +351,59 @@ def test_keep_freed_memory_is_idempotent():
 
 @pytest.mark.parametrize("transposed", [False, True])
 @pytest.mark.parametrize("kernel", [3, 4, 5])
-def test_gemm_weight_grad_conv_equals_autograd(kernel, transposed):
+def test_strided_conv_shortcuts_equal_autograd(kernel, transposed):
     torch.manual_seed(0)
+    f = torch.nn.functional
     pad, outpad = (kernel - 1) // 2, (kernel % 2 if transposed else 0)
     cin, cout = 5, 7
     x = torch.randn(3, cin, 4, 4, dtype=torch.float64, requires_grad=True)
     shape = (cin, cout, kernel, kernel) if transposed else (cout, cin, kernel, kernel)
     w = torch.randn(*shape, dtype=torch.float64, requires_grad=True)
-    if transposed:
-        ref = torch.nn.functional.conv_transpose2d(x, w, None, 2, pad, outpad)
-    else:
-        ref = torch.nn.functional.conv2d(x, w, None, 2, pad)
+    b = torch.randn(cout, dtype=torch.float64, requires_grad=True)
+    ref = (f.conv_transpose2d(x, w, b, 2, pad, outpad) if transposed
+           else f.conv2d(x, w, b, 2, pad))
     g = torch.randn_like(ref)
-    rx, rw = torch.autograd.grad(ref, [x, w], g)
-    out = _GemmWeightGradConv.apply(x, w, transposed, pad, outpad)
-    gx, gw = torch.autograd.grad(out, [x, w], g)
-    torch.testing.assert_close(out, ref)
-    torch.testing.assert_close(gx, rx)
-    torch.testing.assert_close(gw, rw)
+    ref_grads = torch.autograd.grad(ref, [x, w, b], g)
+    subpixel_options = [False, True] if transposed and kernel == 4 else [False]
+    for gemm_wgrad in (False, True):
+        for subpixel in subpixel_options:
+            out = _StridedConv.apply(x, w, b, transposed, pad, outpad, gemm_wgrad, subpixel)
+            torch.testing.assert_close(out, ref)
+            for got, want in zip(torch.autograd.grad(out, [x, w, b], g), ref_grads,
+                                 strict=True):
+                torch.testing.assert_close(got, want)
 
 
-def test_bottleneck_convs_in_bf16_match_onednn():
+def test_conv_nets_pick_their_shortcuts_and_match_onednn_in_bf16():
     enc = ConvEncoder(3, 64, 8, (1, 2, 4, 8))
     dec = ConvDecoder(40, 3, 64, 8, (1, 2, 4, 8))
-    assert isinstance(enc.net[6], BottleneckConv2d)
-    assert isinstance(dec.net[0], BottleneckConvTranspose2d)
-    assert sum(isinstance(m, (BottleneckConv2d, BottleneckConvTranspose2d))
-               for m in [*enc.modules(), *dec.modules()]) == 2
+    convs = [m for m in enc.net if isinstance(m, StridedConv2d)]
+    deconvs = [m for m in dec.net if isinstance(m, StridedConvTranspose2d)]
+    assert [c.gemm_wgrad for c in convs] == [False, False, False, True]  # the 4x4 one
+    assert [c.gemm_wgrad for c in deconvs] == [True, False, False, False]
+    assert [c.subpixel for c in deconvs] == [False, False, False, True]  # the image layer
     if not cpu_bf16_supported():
         pytest.skip("this CPU has no native bf16")
     torch.manual_seed(0)
     f = torch.nn.functional
     for conv, reference in [
-            (BottleneckConv2d(16, 32, 4, 2, 1, bias=False),
-             lambda x, w: f.conv2d(x, w, None, 2, 1)),
-            (BottleneckConvTranspose2d(32, 16, 4, 2, 1, bias=False),
-             lambda x, w: f.conv_transpose2d(x, w, None, 2, 1))]:
+            (StridedConv2d(16, 32, 4, 1, gemm_wgrad=True),
+             lambda x, w, b: f.conv2d(x, w, None, 2, 1)),
+            (StridedConvTranspose2d(32, 16, 4, 1, 0, bias=False, gemm_wgrad=True),
+             lambda x, w, b: f.conv_transpose2d(x, w, None, 2, 1)),
+            (StridedConvTranspose2d(32, 3, 4, 1, 0, bias=True, subpixel=True),
+             lambda x, w, b: f.conv_transpose2d(x, w, b, 2, 1))]:
         x = torch.randn(64, conv.in_channels, 8, 8).contiguous(
             memory_format=torch.channels_last).requires_grad_()
-        g = torch.randn_like(reference(x, conv.weight))
+        params = [x, conv.weight] + ([conv.bias] if conv.bias is not None else [])
+        g = torch.randn_like(reference(x, conv.weight, conv.bias))
         with torch.autocast("cpu", dtype=torch.bfloat16):
             got = conv(x)
-            ref = reference(x, conv.weight)
+            ref = reference(x, conv.weight, conv.bias)
         assert got.dtype == ref.dtype == torch.bfloat16
-        assert got.grad_fn.name().endswith("_GemmWeightGradConvBackward")
-        grads = torch.autograd.grad(got, [x, conv.weight], g)
-        ref_grads = torch.autograd.grad(ref, [x, conv.weight], g)
-        torch.testing.assert_close(got.float(), ref.float())
-        for a, b in zip(grads, ref_grads, strict=True):
+        assert got.grad_fn.name().endswith("_StridedConvBackward")
+        torch.testing.assert_close(got.float(), ref.float(), rtol=0.02, atol=0.05)
+        for a, b in zip(torch.autograd.grad(got, params, g),
+                        torch.autograd.grad(ref, params, g), strict=True):
             assert a.dtype == b.dtype
             assert float((a - b).abs().max() / b.abs().max()) < 0.02

@@ -7,12 +7,12 @@ samples, so the hot path stays a handful of large tensor ops.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .convs import StridedConv2d, StridedConvTranspose2d
 from .kernels import rms_norm_silu
 from .runtime import autocast_dtype
 
@@ -241,86 +241,6 @@ def cnn_stages(size: int, mults: tuple[int, ...], min_res: int = 4) -> int:
     return min(stages, len(mults))
 
 
-def _patches(x: torch.Tensor, kernel: int, pad: int) -> torch.Tensor:
-    """im2col of a stride-2 conv: (N, C, H, W) -> (N * Ho * Wo, kernel^2 * C), (ky, kx, c)."""
-    n, c, h, w = x.shape
-    xp = F.pad(x.permute(0, 2, 3, 1), (0, 0, pad, pad, pad, pad)).contiguous()
-    ho, wo = (h + 2 * pad - kernel) // 2 + 1, (w + 2 * pad - kernel) // 2 + 1
-    sn, sh, sw, sc = xp.stride()
-    view = xp.as_strided((n, ho, wo, kernel, kernel, c), (sn, 2 * sh, 2 * sw, sh, sw, sc))
-    return view.reshape(n * ho * wo, kernel * kernel * c)
-
-
-class _GemmWeightGradConv(torch.autograd.Function):
-    """Stride-2 conv or transposed conv whose weight gradient is one GEMM over patches.
-
-    oneDNN's bf16 weight gradient is slow where the maps are 4x4: at sheeprl's S size it
-    took 49 ms per bottleneck layer against 9-15 ms for the forward; patches + GEMM take
-    19 ms. At 8x8 and above oneDNN is faster, so only the bottleneck layers use this.
-    """
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor, w: torch.Tensor, transposed: bool, pad: int,
-                outpad: int) -> torch.Tensor:
-        if transposed:
-            y = F.conv_transpose2d(x, w, None, 2, pad, outpad)
-        else:
-            y = F.conv2d(x, w, None, 2, pad)
-        ctx.save_for_backward(x, w)
-        ctx.conf = (transposed, pad, outpad)
-        return y
-
-    @staticmethod
-    def backward(ctx, gy: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor,
-                                                 None, None, None]:
-        x, w = ctx.saved_tensors
-        transposed, pad, outpad = ctx.conf
-        k = w.shape[-1]
-        gx = None
-        if ctx.needs_input_grad[0]:
-            gx = torch.ops.aten.convolution_backward(
-                gy, x, w, None, [2, 2], [pad, pad], [1, 1], transposed, [outpad, outpad], 1,
-                [True, False, False])[0]
-        if transposed:  # w (Cin, Cout, k, k): input pixels against patches of gy
-            cin, cout = w.shape[:2]
-            rows = x.permute(0, 2, 3, 1).reshape(-1, cin)
-            gw = (rows.t() @ _patches(gy, k, pad)).view(cin, k, k, cout).permute(0, 3, 1, 2)
-        else:  # w (Cout, Cin, k, k): output gradients against patches of x
-            cout, cin = w.shape[:2]
-            rows = gy.permute(0, 2, 3, 1).reshape(-1, cout)
-            gw = (rows.t() @ _patches(x, k, pad)).view(cout, k, k, cin).permute(0, 3, 1, 2)
-        return gx, gw.contiguous(), None, None, None
-
-
-def _bottleneck_forward(conv: nn.Conv2d | nn.ConvTranspose2d, x: torch.Tensor,
-                        fallback: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
-    """bf16 CPU training: :class:`_GemmWeightGradConv`; anything else: ``fallback``."""
-    dtype = autocast_dtype(x.device.type) or x.dtype
-    if (dtype != torch.bfloat16 or x.device.type != "cpu" or not torch.is_grad_enabled()
-            or conv.bias is not None):
-        return fallback(x)
-    transposed = isinstance(conv, nn.ConvTranspose2d)
-    outpad = conv.output_padding[0] if transposed else 0
-    with torch.autocast(x.device.type, enabled=False):
-        return _GemmWeightGradConv.apply(x.to(dtype), conv.weight.to(dtype), transposed,
-                                         conv.padding[0], outpad)
-
-
-class BottleneckConv2d(nn.Conv2d):
-    """The encoder's last stride-2 conv (4x4 output); see :class:`_GemmWeightGradConv`."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return _bottleneck_forward(self, x, super().forward)
-
-
-class BottleneckConvTranspose2d(nn.ConvTranspose2d):
-    """The decoder's first stride-2 transposed conv (4x4 input); see
-    :class:`_GemmWeightGradConv`."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return _bottleneck_forward(self, x, super().forward)
-
-
 class ConvEncoder(nn.Module):
     """Stride-2 convs with channel norm + SiLU; uint8 NHWC image(s) in, flat features out."""
 
@@ -334,8 +254,7 @@ class ConvEncoder(nn.Module):
         self.out_res = size // 2**stages
         for i, (a, b) in enumerate(zip(chans, chans[1:], strict=False)):
             bottleneck = i == len(chans) - 2 and self.out_res <= 4
-            conv = (BottleneckConv2d if bottleneck else nn.Conv2d)(a, b, kernel, 2, pad,
-                                                                    bias=False)
+            conv = StridedConv2d(a, b, kernel, pad, gemm_wgrad=bottleneck)
             init_linear_(conv.weight)
             layers += [conv, ChannelNormAct(b, norm)]
         self.net = nn.Sequential(*layers)
@@ -372,9 +291,9 @@ class ConvDecoder(nn.Module):
         outs = chans[1:] + [channels]
         for i, (a, b) in enumerate(zip(chans, outs, strict=False)):
             last = i == len(outs) - 1
-            bottleneck = i == 0 and self.res <= 4 and not last
-            conv = (BottleneckConvTranspose2d if bottleneck else nn.ConvTranspose2d)(
-                a, b, kernel, 2, pad, outpad, bias=last)
+            conv = StridedConvTranspose2d(a, b, kernel, pad, outpad, bias=last,
+                                          gemm_wgrad=i == 0 and self.res <= 4,
+                                          subpixel=last)
             init_linear_(conv.weight)
             layers.append(conv)
             if not last:
