@@ -80,16 +80,17 @@ def sample_onehot(logp: torch.Tensor, straight_through: bool = True) -> torch.Te
 
     Inverse-CDF sampling: one uniform per categorical (Gumbel-max needs one per class, and
     on a (1024, 32, 32) imagination step it cost 4x as much). The straight-through term is
-    only built when a gradient can flow.
+    only built when a gradient can flow; without it the one-hot comes in the autocast dtype
+    (exact), which the next layer casts to anyway.
     """
     probs = logp.exp()
     cdf = probs.cumsum(-1)
     u = torch.rand_like(cdf[..., :1]) * cdf[..., -1:]  # < cdf[..., -1], so one bin is hit
     reached = cdf >= u
-    onehot = (reached & ~F.pad(reached[..., :-1], (1, 0))).to(logp.dtype)  # the first one
+    first = reached & ~F.pad(reached[..., :-1], (1, 0))
     if straight_through and torch.is_grad_enabled() and logp.requires_grad:
-        onehot = onehot + probs - probs.detach()
-    return onehot
+        return first.to(logp.dtype) + probs - probs.detach()
+    return first.to(autocast_dtype(logp.device.type) or logp.dtype)
 
 
 def categorical_kl(logp: torch.Tensor, logq: torch.Tensor) -> torch.Tensor:
