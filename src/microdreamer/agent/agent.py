@@ -91,6 +91,7 @@ class Agent:
         if self.device.type == "cpu" and cfg.cpu_keep_memory:
             keep_freed_memory()
         kernels.use_compiled(cfg.fused_norm)
+        self._dynamics_step = kernels.StaticCompiled(self._imagine_step)
         self._scaler = torch.amp.GradScaler("cuda") if self._amp == torch.float16 else None
         if cfg.compile:
             self.wm.encoder.compile()
@@ -214,24 +215,32 @@ class Agent:
             "is_terminal": self._tensor(batch["is_terminal"]).bool(),
         }
 
+    def _imagine_step(self, deter: torch.Tensor, stoch: torch.Tensor, act: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One imagined step after ``act``: (deter, stoch, feat)."""
+        rssm = self.wm.rssm
+        deter, stoch = rssm.img_step(deter, stoch, rssm.action_in(act))
+        return deter, stoch, self.wm.feat(deter, stoch)
+
     def _imagine(self, deter: torch.Tensor, stoch: torch.Tensor, term: torch.Tensor
                  ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], torch.Tensor]:
         """Actor and critic losses from imagined rollouts starting at every posterior."""
         cfg, wm, actor, critic = self.cfg, self.wm, self.actor, self.critic
-        rssm = wm.rssm
         backprop = cfg.backprop_dynamics and not self.discrete
         feats = [wm.feat(deter, stoch)]
         acts, params = [], []
         # Backprop: gradients flow through the (frozen) model into the actions. REINFORCE
         # needs no graph through the dynamics, only the actor's, one evaluation per state.
+        # The no-grad step is compiled where it is large (kernels.StaticCompiled).
         dynamics_ctx = contextlib.nullcontext if backprop else torch.no_grad
+        step = self._imagine_step if backprop else self._dynamics_step
         with frozen(wm) if backprop else contextlib.nullcontext():
             for _ in range(cfg.imag_horizon):
                 p = actor.dist(feats[-1])
                 with dynamics_ctx():
                     act = actor.sample(p)
-                    deter, stoch = rssm.img_step(deter, stoch, rssm.action_in(act))
-                    feats.append(wm.feat(deter, stoch))
+                    deter, stoch, feat = step(deter, stoch, act)
+                feats.append(feat)
                 acts.append(act)
                 params.append(p)
         feat = torch.stack(feats, 1)

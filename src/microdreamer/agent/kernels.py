@@ -27,6 +27,8 @@ reason and the eager versions are used from then on.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -36,9 +38,8 @@ import torch.nn.functional as F
 # cores (env workers, a second run) each region's barrier waits for a descheduled thread:
 # measured on 2 busy cores, a model with 1e5-element activations went from 0.15 to 5.3 s
 # per update. Eager ops stay single-threaded on small tensors. Small calls also gain little
-# from fusion, and a policy step (one env) would need a compile of its own. 2^19 takes in
-# the (1024, 512) imagination activations of sheeprl's S size (float32 update -2%).
-COMPILE_MIN_NUMEL = 1 << 19
+# from fusion, and a policy step (one env) would need a compile of its own.
+COMPILE_MIN_NUMEL = 1 << 20
 
 _state: dict[str, object] = {"enabled": False, "fwd": None, "bwd": None,
                              "mse_fwd": None, "mse_bwd": None}
@@ -207,3 +208,29 @@ def image_mse(pred: torch.Tensor, img: torch.Tensor) -> torch.Tensor:
         except Exception as err:  # noqa: BLE001 - any compile failure falls back to eager
             _disable(err)
     return _ImageMSE.apply(pred, img, False)
+
+
+class StaticCompiled:
+    """``fn`` compiled for static shapes on its first large call, eager otherwise.
+
+    For whole no-grad steps over fixed-size batches (the imagination step: 1024 states at
+    batch 16x64), where inductor fuses the elementwise ops between the GEMMs. "Large" means
+    an argument of :data:`COMPILE_MIN_NUMEL` elements or more, for the reason given there;
+    each new shape compiles once (seconds). A compile failure warns and switches all
+    compiled kernels off.
+    """
+
+    def __init__(self, fn: Callable[..., Any]) -> None:
+        self.fn = fn
+        self.compiled: Callable[..., Any] | None = None
+
+    def __call__(self, *args: torch.Tensor) -> Any:
+        if (max(a.numel() for a in args) >= COMPILE_MIN_NUMEL
+                and not torch.compiler.is_compiling() and _compiled_ready()):
+            if self.compiled is None:
+                self.compiled = torch.compile(self.fn, dynamic=False)
+            try:
+                return self.compiled(*args)
+            except Exception as err:  # noqa: BLE001 - any compile failure falls back to eager
+                _disable(err)
+        return self.fn(*args)
