@@ -93,6 +93,17 @@ def _disable(err: Exception) -> None:
     _state["enabled"] = False
 
 
+def _column_sum(p: torch.Tensor) -> torch.Tensor:
+    """``p.sum(0)`` of an (R, C) map, summed as (R/k, k*C) rows first: aten's column sum
+    vectorises over the row, and 24-64 wide rows ran at a third to two thirds of the
+    speed (a (1M, 24) float32 map: 8.8 -> 2.7 ms)."""
+    rows, c = p.shape
+    k = 1
+    while k * c < 512 and rows % (2 * k) == 0:
+        k *= 2
+    return p.reshape(rows // k, k * c).sum(0).view(k, c).sum(0)
+
+
 class _CompiledRMSNormSiLU(torch.autograd.Function):
     """2-D input (N, C); saves x and the (N, 1) float32 inverse RMS."""
 
@@ -117,7 +128,7 @@ class _CompiledRMSNormSiLU(torch.autograd.Function):
                 _disable(err)
         if gx is None:
             gx, gw_rows = _backward_math(g, x, r, w)
-        return gx, gw_rows.sum(0).to(w.dtype), None
+        return gx, _column_sum(gw_rows).to(w.dtype), None
 
 
 class _EagerRMSNormSiLU(torch.autograd.Function):
