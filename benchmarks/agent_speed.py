@@ -91,7 +91,8 @@ MATCHED = {
 }
 
 
-def bench_config(cfg: AgentConfig, quick: bool, device: str, latency: bool = True) -> dict:
+def bench_config(cfg: AgentConfig, quick: bool, device: str, latency: bool = True,
+                 updates: int = 3) -> dict:
     """Params, updates at 16 x 64 (and the preset's batch) and policy latency of one config."""
     obs_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)})
     agent = Agent(obs_space, gym.spaces.Discrete(4), cfg, device=device)
@@ -99,7 +100,7 @@ def bench_config(cfg: AgentConfig, quick: bool, device: str, latency: bool = Tru
     if quick:
         out["update_preset_batch"] = time_updates(agent, 4, 16, 2, 10.0)
         return out
-    out["update_16x64"] = time_updates(agent, 16, 64, 3, 30.0)
+    out["update_16x64"] = time_updates(agent, 16, 64, updates, 10.0 * updates)
     if [cfg.batch_size, cfg.batch_length] != [16, 64]:
         out["update_preset_batch"] = time_updates(
             agent, cfg.batch_size, cfg.batch_length, 3, 30.0)
@@ -285,11 +286,12 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"[agent_speed] ours at {size} dims, {label(amp)} ...", flush=True)
                 cfg = AgentConfig.from_preset("tiny", **dims, amp=amp, batch_size=16,
                                               batch_length=64)
+                # 5 timed updates each side: the ratios are the headline
                 matched.setdefault(size, {})[label(amp)] = bench_config(
-                    cfg, False, device, latency=False)
+                    cfg, False, device, latency=False, updates=5)
                 print(f"[agent_speed] sheeprl {size} {SHEEPRL_PRECISION[amp]} ...", flush=True)
                 sheeprl.setdefault(size, {})[label(amp)] = sheeprl_bench(
-                    16, 64, 3, args.threads, size, SHEEPRL_PRECISION[amp])
+                    16, 64, 5, args.threads, size, SHEEPRL_PRECISION[amp])
     headline: dict = {"updates_per_s": {
         f"{n} {p}": r.get("update_16x64", r["update_preset_batch"])["updates_per_s"]
         for n, by_prec in results.items() for p, r in by_prec.items()}}
