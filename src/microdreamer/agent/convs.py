@@ -42,11 +42,11 @@ def subpixel_conv_transpose(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | 
     # tap ky = 2 * dy + py of the 4x4 kernel serves output phase py with input offset dy
     taps = w.view(cin, cout, 2, 2, 2, 2).flip(2, 4)  # (ci, co, dy, py, dx, px)
     w2 = taps.permute(3, 5, 1, 0, 2, 4).reshape(4 * cout, cin, 2, 2)
-    bias = None if b is None else b.repeat(4)  # the same bias for every phase
-    y = F.conv2d(x, w2, bias, padding=1)  # (N, (py, px, co), h + 1, w + 1)
+    y = F.conv2d(x, w2, padding=1)  # (N, (py, px, co), h + 1, w + 1)
     y = y.permute(0, 2, 3, 1).reshape(n, h + 1, wd + 1, 2, 2, cout)
     y = y.permute(0, 1, 3, 2, 4, 5).reshape(n, 2 * h + 2, 2 * wd + 2, cout)[:, 1:-1, 1:-1]
-    return y.contiguous().permute(0, 3, 1, 2)
+    y = y + b if b is not None else y.contiguous()  # one pass makes it contiguous NHWC
+    return y.permute(0, 3, 1, 2)
 
 
 class _StridedConv(torch.autograd.Function):
@@ -70,14 +70,13 @@ class _StridedConv(torch.autograd.Function):
     def backward(ctx, gy: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         x, w = ctx.saved_tensors
         transposed, pad, outpad, gemm_wgrad, has_bias = ctx.conf
-        mask = [ctx.needs_input_grad[0], not gemm_wgrad, False]
-        gx = gw = None
+        mask = [ctx.needs_input_grad[0], not gemm_wgrad, has_bias]
+        gx = gw = gb = None
         if any(mask):
-            gx, gw, _ = torch.ops.aten.convolution_backward(
-                gy, x, w, None, [2, 2], [pad, pad], [1, 1], transposed, [outpad, outpad], 1,
-                mask)
-        # a plain sum: oneDNN's bias gradient of a 3-channel map cost 18 ms of 35 (bf16)
-        gb = gy.sum((0, 2, 3)) if has_bias else None
+            bias_sizes = [w.shape[1 if transposed else 0]] if has_bias else None
+            gx, gw, gb = torch.ops.aten.convolution_backward(
+                gy, x, w, bias_sizes, [2, 2], [pad, pad], [1, 1], transposed,
+                [outpad, outpad], 1, mask)
         if gemm_wgrad:
             k = w.shape[-1]
             if transposed:  # w (Cin, Cout, k, k): input pixels against patches of gy

@@ -80,17 +80,16 @@ def sample_onehot(logp: torch.Tensor, straight_through: bool = True) -> torch.Te
 
     Inverse-CDF sampling: one uniform per categorical (Gumbel-max needs one per class, and
     on a (1024, 32, 32) imagination step it cost 4x as much). The straight-through term is
-    only built when a gradient can flow; without it the one-hot comes in the autocast dtype
-    (exact), which the next layer casts to anyway.
+    only built when a gradient can flow.
     """
     probs = logp.exp()
     cdf = probs.cumsum(-1)
     u = torch.rand_like(cdf[..., :1]) * cdf[..., -1:]  # < cdf[..., -1], so one bin is hit
     reached = cdf >= u
-    first = reached & ~F.pad(reached[..., :-1], (1, 0))
+    onehot = (reached & ~F.pad(reached[..., :-1], (1, 0))).to(logp.dtype)  # the first one
     if straight_through and torch.is_grad_enabled() and logp.requires_grad:
-        return first.to(logp.dtype) + probs - probs.detach()
-    return first.to(autocast_dtype(logp.device.type) or logp.dtype)
+        onehot = onehot + probs - probs.detach()
+    return onehot
 
 
 def categorical_kl(logp: torch.Tensor, logq: torch.Tensor) -> torch.Tensor:
