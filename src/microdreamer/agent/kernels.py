@@ -239,6 +239,12 @@ class StaticCompiled:
         if (max(a.numel() for a in args) >= COMPILE_MIN_NUMEL
                 and not torch.compiler.is_compiling() and _compiled_ready()):
             if self.compiled is None:
+                # one graph per bound object (dynamo guards on it) and shape: a process
+                # that builds many agents (a benchmark, a sweep) would pass the default 8
+                config = torch._dynamo.config
+                name = "recompile_limit" if hasattr(config, "recompile_limit") \
+                    else "cache_size_limit"
+                setattr(config, name, max(getattr(config, name), 64))
                 self.compiled = torch.compile(self.fn, dynamic=False)
             try:
                 return self.compiled(*args)

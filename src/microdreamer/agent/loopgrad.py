@@ -28,7 +28,10 @@ class _Deferred:
         self.dtype = autocast_dtype(weight.device.type) or weight.dtype
         self.weight, self.bias, self.groups = weight, bias, groups
         self.w = weight.detach().to(self.dtype)
-        self.b = None if bias is None else bias.detach().to(self.dtype)
+        # as in eager: autocast's linear adds the bias in its dtype, BlockLinear's float32
+        # bias promotes the output (the block GRU's gates and state stay float32)
+        self.b = None if bias is None else bias.detach().to(
+            self.dtype if groups is None else bias.dtype)
         self.inputs: list[torch.Tensor] = []
         self.grads: list[torch.Tensor] = []
         # every step takes this token as an input, so autograd runs _Collect.backward
