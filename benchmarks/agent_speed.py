@@ -9,7 +9,8 @@ sheeprl's DreamerV3 sizes XS and S, it times our agent built at that size's dime
 (``MATCHED``) and sheeprl itself, installed from PyPI into a separate venv
 (``/tmp/sheeprl-venv``), at the same batch, threads and precision (``32-true`` /
 ``bf16-mixed``) in the same run; ``speedup_vs_sheeprl`` is the worst of those ratios. If the
-install or run fails, the reason is recorded instead of a number.
+install or run fails, the reason is recorded instead of a number. Every configuration, ours
+and sheeprl's, is timed in a fresh process.
 A full run writes ``benchmarks/results/agent_speed.json`` and ``.png``; ``--quick`` is a
 smoke run (``agent_speed_quick.json``).
 """
@@ -110,6 +111,34 @@ def bench_config(cfg: AgentConfig, quick: bool, device: str, latency: bool = Tru
         out["policy_latency_s"] = {"envs_1": time_policy(agent, 1),
                                    "envs_16": time_policy(agent, 16)}
     return out
+
+
+def bench_in_fresh_process(kind: str, name: str, amp: str | None, threads: int) -> dict:
+    """:func:`bench_config` of one preset or matched config in a new Python process.
+
+    Each configuration gets a fresh process, as sheeprl does below: in one long process the
+    later configurations ran up to 7% slower (allocator and compile-cache state left by the
+    earlier, larger models).
+    """
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--threads", str(threads),
+           "--only", f"{kind}:{name}:{label(amp)}"]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+    for line in run.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return json.loads(line[7:])
+    raise RuntimeError(f"benchmark of {kind} {name} {label(amp)} failed:\n{run.stderr[-4000:]}")
+
+
+def bench_one(spec: str, device: str) -> dict:
+    """The ``--only kind:name:precision`` run: preset or matched (sheeprl dims) config."""
+    kind, name, prec = spec.split(":")
+    amp = None if prec == "fp32" else prec
+    if kind == "preset":
+        return bench_config(AgentConfig.from_preset(name, amp=amp), False, device)
+    cfg = AgentConfig.from_preset("tiny", **MATCHED[name], amp=amp, batch_size=16,
+                                  batch_length=64)
+    # 5 timed updates each side: the ratios are the headline
+    return bench_config(cfg, False, device, latency=False, updates=5)
 
 
 def precisions(device: str) -> list[str | None]:
@@ -263,9 +292,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--presets", default=None, help="comma list (default: all; quick: tiny)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-sheeprl", action="store_true")
+    ap.add_argument("--only", default=None, help=argparse.SUPPRESS)  # kind:name:precision
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     device = "cuda" if torch.cuda.is_available() else "cpu"
+    if args.only:
+        print("RESULT " + json.dumps(bench_one(args.only, device)), flush=True)
+        return
     names = args.presets.split(",") if args.presets else (
         ["tiny"] if args.quick else ["size1m", "tiny", "small", "medium", "large", "lab"])
     precs = [None] if args.quick else precisions(device)
@@ -273,7 +306,8 @@ def main(argv: list[str] | None = None) -> None:
     for name in names:
         for amp in precs:
             print(f"[agent_speed] preset {name} {label(amp)} ...", flush=True)
-            res = bench_config(AgentConfig.from_preset(name, amp=amp), args.quick, device)
+            res = (bench_config(AgentConfig.from_preset(name, amp=amp), True, device)
+                   if args.quick else bench_in_fresh_process("preset", name, amp, args.threads))
             results.setdefault(name, {})[label(amp)] = res
             key = "update_preset_batch" if args.quick else "update_16x64"
             print(f"  params {res['params']['total']:,}  {res[key]['s_per_update']:.3f} s/update",
@@ -281,14 +315,11 @@ def main(argv: list[str] | None = None) -> None:
     matched: dict = {}
     sheeprl: dict = {}
     if not args.quick and not args.no_sheeprl:
-        for size, dims in MATCHED.items():
+        for size in MATCHED:
             for amp in precs:
                 print(f"[agent_speed] ours at {size} dims, {label(amp)} ...", flush=True)
-                cfg = AgentConfig.from_preset("tiny", **dims, amp=amp, batch_size=16,
-                                              batch_length=64)
-                # 5 timed updates each side: the ratios are the headline
-                matched.setdefault(size, {})[label(amp)] = bench_config(
-                    cfg, False, device, latency=False, updates=5)
+                matched.setdefault(size, {})[label(amp)] = bench_in_fresh_process(
+                    "matched", size, amp, args.threads)
                 print(f"[agent_speed] sheeprl {size} {SHEEPRL_PRECISION[amp]} ...", flush=True)
                 sheeprl.setdefault(size, {})[label(amp)] = sheeprl_bench(
                     16, 64, 5, args.threads, size, SHEEPRL_PRECISION[amp])

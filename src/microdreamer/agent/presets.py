@@ -120,7 +120,7 @@ class AgentConfig:
     compile: bool = False  # torch.compile the update (CUDA mostly; CPU needs a C++ compiler)
     amp: str | None = None  # "bf16" autocast (CUDA, or CPUs with native bf16) | "fp16" (CUDA)
     cpu_keep_memory: bool = True  # glibc keeps freed blocks for reuse (runtime.py says why)
-    fused_norm: bool = True  # compiled RMSNorm+SiLU kernel, eager fallback (kernels.py)
+    fused_norm: bool = True  # compiled kernels (norm, image loss, imagination step; kernels.py)
     channels_last: bool = True
     batch_size: int = 16  # suggested replay batch for this preset (used by the trainer)
     batch_length: int = 32
