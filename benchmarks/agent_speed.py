@@ -292,7 +292,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--presets", default=None, help="comma list (default: all; quick: tiny)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-sheeprl", action="store_true")
-    ap.add_argument("--only", default=None, help=argparse.SUPPRESS)  # kind:name:precision
+    ap.add_argument("--only", default=None, metavar="KIND:NAME:PREC",
+                    help="time one configuration and print it, e.g. "
+                         "matched:dreamer_v3_S:bf16 or preset:tiny:fp32")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     device = "cuda" if torch.cuda.is_available() else "cpu"

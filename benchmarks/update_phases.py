@@ -1,0 +1,206 @@
+"""Where a DreamerV3 update's time goes: wall time per phase and the profiler's top ops.
+
+Usage: ``python benchmarks/update_phases.py [--quick] [--out FILE] [--sizes dreamer_v3_S]``
+
+For our agent at sheeprl's XS and S dimensions (``agent_speed.MATCHED``), batch 16 x 64,
+float32 and (where native) bf16, each in a fresh process: seconds per full update, then the
+update's parts timed one by one as :meth:`Agent._update` runs them (world-model forward,
+imagination forward, replay-value forward, the one backward, the optimiser step), the
+world-model forward's own parts (encoder, 64-step filter loop, decoder loss; timed as
+separate forward passes), and the 15 ops with the most self time under ``torch.profiler``.
+A full run writes ``benchmarks/results/update_phases.json`` and ``.png``; ``--quick`` runs
+the XS size in float32 with 2 updates (``update_phases_quick.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from microdreamer.agent import Agent, AgentConfig
+
+try:
+    from agent_speed import MATCHED, label, make_batch, precisions
+    from common import machine
+except ImportError:  # run as a module from the project root
+    from benchmarks.agent_speed import MATCHED, label, make_batch, precisions
+    from benchmarks.common import machine
+
+ROOT = Path(__file__).resolve().parent
+PHASES = ("world_model_fwd", "imagination_fwd", "replay_value_fwd", "backward", "optimizer")
+PARTS = ("encoder_fwd", "filter_loop_fwd", "decoder_loss_fwd")
+
+
+def timed_update(agent: Agent, data: dict) -> dict[str, float]:
+    """One update, as Agent._update does it, with a clock between its phases."""
+    times: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        times[name] = now - clock
+        clock = now
+
+    with agent._autocast():
+        losses, deters, stochs, _ = agent.wm.loss(
+            data["obs"], data["action"], data["reward"], data["is_first"],
+            data["is_terminal"])
+        lap("world_model_fwd")
+        ac_losses, _, ret0 = agent._imagine(deters.detach().flatten(0, 1),
+                                            stochs.detach().flatten(0, 1),
+                                            data["is_terminal"].flatten())
+        lap("imagination_fwd")
+        losses.update(ac_losses)
+        losses["repval"] = agent._replay_value(deters, stochs, data, ret0)
+        lap("replay_value_fwd")
+    total = sum(agent.cfg.loss_scales[k] * v for k, v in losses.items())
+    opt = agent.opts["all"]
+    opt.zero_grad(set_to_none=True)
+    total.backward()
+    lap("backward")
+    opt.step()
+    lap("optimizer")
+    return times
+
+
+def timed_parts(agent: Agent, data: dict) -> dict[str, float]:
+    """The world-model forward's parts, each as its own forward pass."""
+    wm, rssm, cfg = agent.wm, agent.wm.rssm, agent.cfg
+    b, t = data["reward"].shape
+    flat = {k: v.flatten(0, 1) for k, v in data["obs"].items()}
+    out = {}
+    with agent._autocast():
+        t0 = time.perf_counter()
+        embed = wm.encoder(flat)
+        out["encoder_fwd"] = time.perf_counter() - t0
+        emb_in = rssm.embed_in(embed).view(b, t, -1)
+        act_in = rssm.action_in(data["action"])
+        t0 = time.perf_counter()
+        deters, stochs, _ = rssm.observe(emb_in, act_in, data["is_first"],
+                                         embed.new_zeros(b, cfg.deter),
+                                         embed.new_zeros(b, cfg.stoch * cfg.classes))
+        out["filter_loop_fwd"] = time.perf_counter() - t0
+        feat = wm.feat(deters, stochs).flatten(0, 1)
+        t0 = time.perf_counter()
+        wm.decoder.loss(feat, flat).mean()
+        out["decoder_loss_fwd"] = time.perf_counter() - t0
+    return out
+
+
+def measure(size: str, amp: str | None, updates: int) -> dict:
+    """All figures of one configuration (run inside its own process)."""
+    cfg = AgentConfig.from_preset("tiny", **MATCHED[size], amp=amp, batch_size=16,
+                                  batch_length=64)
+    obs_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)})
+    agent = Agent(obs_space, gym.spaces.Discrete(4), cfg)
+    batch = make_batch(16, 64, np.random.default_rng(0))
+    agent.train(batch)  # warm-up: allocator, compiled kernels
+    full = []
+    for _ in range(updates):
+        t0 = time.perf_counter()
+        agent.train(batch)
+        full.append(time.perf_counter() - t0)
+    data = agent._prep(batch)
+    phases = [timed_update(agent, data) for _ in range(updates)]
+    parts = [timed_parts(agent, data) for _ in range(updates)]
+    median = lambda rows, k: float(np.median([r[k] for r in rows]))  # noqa: E731
+    from torch.profiler import profile
+    with profile() as prof:
+        agent.train(batch)
+    top = [{"op": e.key, "self_s": e.self_cpu_time_total / 1e6, "calls": e.count}
+           for e in sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)[:15]]
+    return {"s_per_update": float(np.median(full)), "all_s": full,
+            "phases_s": {k: median(phases, k) for k in PHASES},
+            "world_model_parts_s": {k: median(parts, k) for k in PARTS},
+            "top_ops_profiled": top, "params": agent.num_params()["total"]}
+
+
+def in_fresh_process(size: str, amp: str | None, updates: int, threads: int) -> dict:
+    """:func:`measure` in a new Python process (as agent_speed times its configurations)."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--threads", str(threads),
+           "--only", f"{size}:{label(amp)}:{updates}"]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+    for line in run.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return json.loads(line[7:])
+    raise RuntimeError(f"update_phases {size} {label(amp)} failed:\n{run.stderr[-4000:]}")
+
+
+def plot(results: dict, path: Path) -> None:
+    """Stacked bar per configuration: seconds per phase."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [f"{s.split('_')[-1]} {p}" for s, by in results.items() for p in by]
+    rows = [r for by in results.values() for r in by.values()]
+    fig, ax = plt.subplots(figsize=(7, 0.5 * len(rows) + 1.5))
+    left = np.zeros(len(rows))
+    for phase in PHASES:
+        vals = np.array([r["phases_s"][phase] for r in rows])
+        ax.barh(names, vals, left=left, label=phase)
+        left += vals
+    ax.set_xlabel("seconds per update (batch 16 x 64)")
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title("DreamerV3 update by phase, our agent at sheeprl's dimensions", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Measure each size and precision in a fresh process; write JSON and PNG."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="smoke run (< 1 min)")
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--sizes", default=",".join(MATCHED), help="comma list of MATCHED sizes")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--only", default=None, help=argparse.SUPPRESS)  # size:precision:updates
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    if args.only:
+        size, prec, updates = args.only.split(":")
+        res = measure(size, None if prec == "fp32" else prec, int(updates))
+        print("RESULT " + json.dumps(res), flush=True)
+        return
+    sizes = ["dreamer_v3_XS"] if args.quick else args.sizes.split(",")
+    precs = [None] if args.quick else precisions("cpu")
+    updates = 2 if args.quick else 5
+    results: dict = {}
+    for size in sizes:
+        for amp in precs:
+            print(f"[update_phases] {size} {label(amp)} ...", flush=True)
+            res = in_fresh_process(size, amp, updates, args.threads)
+            results.setdefault(size, {})[label(amp)] = res
+            print(f"  {res['s_per_update']:.3f} s/update  " + "  ".join(
+                f"{k} {v:.3f}" for k, v in res["phases_s"].items()), flush=True)
+    headline = {f"{s} {p}": {"s_per_update": round(r["s_per_update"], 3),
+                             **{k: round(v, 3) for k, v in r["phases_s"].items()},
+                             **{k: round(v, 3) for k, v in r["world_model_parts_s"].items()}}
+                for s, by in results.items() for p, r in by.items()}
+    report = {"headline": headline, "results": results,
+              "command": " ".join([Path(sys.argv[0]).name] + (argv or sys.argv[1:])),
+              "machine": machine(),
+              "versions": {"torch": torch.__version__, "numpy": np.__version__},
+              "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    out = args.out or ROOT / "results" / ("update_phases_quick.json" if args.quick
+                                          else "update_phases.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2))
+    plot(results, out.with_suffix(".png"))
+    print(f"[update_phases] wrote {out}")
+    print(json.dumps(headline, indent=2))
+
+
+if __name__ == "__main__":
+    main()
