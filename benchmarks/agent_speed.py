@@ -8,9 +8,9 @@ float32 and (where the CPU or GPU computes it natively) bf16 autocast: updates/s
 sheeprl's DreamerV3 sizes XS and S, it times our agent built at that size's dimensions
 (``MATCHED``) and sheeprl itself, installed from PyPI into a separate venv
 (``/tmp/sheeprl-venv``), at the same batch, threads and precision (``32-true`` /
-``bf16-mixed``) in the same run; ``speedup_vs_sheeprl`` is the worst of those ratios. If the
-install or run fails, the reason is recorded instead of a number. Every configuration, ours
-and sheeprl's, is timed in a fresh process.
+``bf16-mixed``) in the same run, both on the CPU; ``speedup_vs_sheeprl`` is the worst of
+those ratios. If the install or run fails, the reason is recorded instead of a number. Every
+configuration, ours and sheeprl's, is timed in a fresh process.
 A full run writes ``benchmarks/results/agent_speed.json`` and ``.png``; ``--quick`` is a
 smoke run (``agent_speed_quick.json``).
 """
@@ -137,8 +137,9 @@ def bench_one(spec: str, device: str) -> dict:
         return bench_config(AgentConfig.from_preset(name, amp=amp), False, device)
     cfg = AgentConfig.from_preset("tiny", **MATCHED[name], amp=amp, batch_size=16,
                                   batch_length=64)
-    # 5 timed updates each side: the ratios are the headline
-    return bench_config(cfg, False, device, latency=False, updates=5)
+    # on the CPU, where sheeprl is timed; 5 timed updates each side: the ratios are the
+    # headline
+    return bench_config(cfg, False, "cpu", latency=False, updates=5)
 
 
 def precisions(device: str) -> list[str | None]:
@@ -318,7 +319,7 @@ def main(argv: list[str] | None = None) -> None:
     sheeprl: dict = {}
     if not args.quick and not args.no_sheeprl:
         for size in MATCHED:
-            for amp in precs:
+            for amp in precisions("cpu"):  # both sides on the CPU
                 print(f"[agent_speed] ours at {size} dims, {label(amp)} ...", flush=True)
                 matched.setdefault(size, {})[label(amp)] = bench_in_fresh_process(
                     "matched", size, amp, args.threads)
