@@ -1,4 +1,4 @@
-"""The fused RMSNorm+SiLU kernel: compiled and eager versions against autograd's reference."""
+"""The compiled kernels (RMSNorm+SiLU, image MSE, StaticCompiled) against eager references."""
 
 from __future__ import annotations
 
@@ -92,3 +92,49 @@ def test_compile_failure_falls_back_to_eager_with_a_warning(compiled):
         y = kernels.rms_norm_silu(x, w)
     assert not kernels._state["enabled"]
     torch.testing.assert_close(y, reference(x, w))
+
+
+def image_mse_reference(pred: torch.Tensor, img: torch.Tensor) -> torch.Tensor:
+    return (pred.float() - (img.float() / 255.0 - 0.5)).square().flatten(1).sum(-1)
+
+
+@pytest.mark.parametrize("size", [8, 64])  # eager below COMPILE_MIN_NUMEL, compiled above
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_image_mse_matches_autograd(compiled, size, dtype):
+    if size == 64 and shutil.which("c++") is None and shutil.which("g++") is None:
+        pytest.skip("torch.compile on CPU needs a C++ compiler")
+    torch.manual_seed(0)
+    img = torch.randint(0, 256, (90, size, size, 3), dtype=torch.uint8)
+    pred = (torch.rand(90, size, size, 3) - 0.5).to(dtype).requires_grad_()
+    assert (pred.numel() >= kernels.COMPILE_MIN_NUMEL) == (size == 64)
+    g = torch.randn(90)
+    loss = kernels.image_mse(pred, img)
+    (grad,) = torch.autograd.grad(loss, pred, g)
+    ref = image_mse_reference(pred, img)
+    (ref_grad,) = torch.autograd.grad(ref, pred, g)
+    assert loss.dtype == torch.float32 and grad.dtype == dtype
+    assert kernels._state["enabled"]
+    torch.testing.assert_close(loss, ref, rtol=1e-5, atol=1e-3)
+    torch.testing.assert_close(grad.float(), ref_grad.float(), rtol=1e-2, atol=1e-2)
+    with pytest.raises(ValueError, match="differ"):
+        kernels.image_mse(pred[:, :4], img)
+
+
+def test_static_compiled_only_for_large_inputs_with_eager_fallback(compiled):
+    def step(x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(x) * 2 + 1
+
+    small, big = torch.randn(10), torch.randn(kernels.COMPILE_MIN_NUMEL)
+    fn = kernels.StaticCompiled(step)
+    torch.testing.assert_close(fn(small), step(small))
+    assert fn.compiled is None  # small inputs never compile
+
+    def broken(*args):
+        raise RuntimeError("inductor failed")
+
+    fn.compiled = broken
+    with pytest.warns(RuntimeWarning, match="inductor failed"):
+        out = fn(big)
+    torch.testing.assert_close(out, step(big))
+    assert not kernels._state["enabled"]  # every compiled kernel is off from then on
+    torch.testing.assert_close(fn(big), step(big))
