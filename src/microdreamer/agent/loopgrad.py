@@ -1,12 +1,12 @@
 """Weight gradients of an unrolled recurrent loop, computed once instead of once per step.
 
 Filtering a (16, 64) replay batch runs the RSSM's layers 64 times on 16 rows each. Autograd
-then computes and sums 64 full-size weight gradients per layer, which at sheeprl's S
-dimensions (2.5M recurrent weights) moved ~1.3 GB through memory per update and made the
-loop's backward 2x its forward. Within :func:`deferred_weight_grads` a layer instead keeps
-each step's input and output gradient and computes its weight gradient in one matrix product
-over all steps when the backward pass has finished the loop (the same sum, accumulated in
-float32 inside the product rather than step by step in the weight's dtype).
+then computes and sums 64 full-size weight gradients per layer: at sheeprl's S dimensions
+(2.5M recurrent weights, bf16) the loop's backward took 0.20 s against 0.10 s forward.
+Within :func:`deferred_weight_grads` a layer instead keeps each step's input and output
+gradient and computes its weight gradient in one matrix product over all steps when the
+backward pass has finished the loop (the same sum, accumulated in float32 inside the
+product rather than step by step in the weight's dtype); the backward then takes 0.14 s.
 """
 
 from __future__ import annotations
