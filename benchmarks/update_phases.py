@@ -7,7 +7,8 @@ float32 and (where native) bf16, each in a fresh process: seconds per full updat
 update's parts timed one by one as :meth:`Agent._update` runs them (world-model forward,
 imagination forward, replay-value forward, the one backward, the optimiser step), the
 world-model forward's own parts (encoder, 64-step filter loop, decoder loss; timed as
-separate forward passes), and the 15 ops with the most self time under ``torch.profiler``.
+separate forward passes), the 15 ops with the most self time under ``torch.profiler``, and
+the GFLOP of the update's matmuls and convs (``torch.utils.flop_counter``).
 A full run writes ``benchmarks/results/update_phases.json`` and ``.png``; ``--quick`` runs
 the XS size in float32 with 2 updates (``update_phases_quick.json``).
 """
@@ -96,6 +97,27 @@ def timed_parts(agent: Agent, data: dict) -> dict[str, float]:
     return out
 
 
+def count_gflop(size: str, amp: str | None, batch: dict) -> dict[str, float]:
+    """GFLOP of one update's matmuls and convs (torch.utils.flop_counter), by op.
+
+    Counted on an agent without compiled kernels: ops inside compiled graphs do not pass
+    the dispatcher the counter listens on.
+    """
+    from torch.utils.flop_counter import FlopCounterMode
+
+    cfg = AgentConfig.from_preset("tiny", **MATCHED[size], amp=amp, batch_size=16,
+                                  batch_length=64, fused_norm=False)
+    obs_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)})
+    agent = Agent(obs_space, gym.spaces.Discrete(4), cfg)
+    counter = FlopCounterMode(display=False)
+    with counter:
+        agent.train(batch)
+    out = {str(k).removeprefix("aten."): v / 1e9
+           for k, v in counter.get_flop_counts()["Global"].items()}
+    out["total"] = counter.get_total_flops() / 1e9
+    return out
+
+
 def measure(size: str, amp: str | None, updates: int) -> dict:
     """All figures of one configuration (run inside its own process)."""
     cfg = AgentConfig.from_preset("tiny", **MATCHED[size], amp=amp, batch_size=16,
@@ -119,6 +141,7 @@ def measure(size: str, amp: str | None, updates: int) -> dict:
     top = [{"op": e.key, "self_s": e.self_cpu_time_total / 1e6, "calls": e.count}
            for e in sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)[:15]]
     return {"s_per_update": float(np.median(full)), "all_s": full,
+            "gflop_per_update": count_gflop(size, amp, batch),
             "phases_s": {k: median(phases, k) for k in PHASES},
             "world_model_parts_s": {k: median(parts, k) for k in PARTS},
             "top_ops_profiled": top, "params": agent.num_params()["total"]}
@@ -185,6 +208,7 @@ def main(argv: list[str] | None = None) -> None:
             print(f"  {res['s_per_update']:.3f} s/update  " + "  ".join(
                 f"{k} {v:.3f}" for k, v in res["phases_s"].items()), flush=True)
     headline = {f"{s} {p}": {"s_per_update": round(r["s_per_update"], 3),
+                             "gflop_per_update": round(r["gflop_per_update"]["total"], 1),
                              **{k: round(v, 3) for k, v in r["phases_s"].items()},
                              **{k: round(v, 3) for k, v in r["world_model_parts_s"].items()}}
                 for s, by in results.items() for p, r in by.items()}
