@@ -33,9 +33,9 @@ from microdreamer.agent import Agent, AgentConfig
 from microdreamer.agent.runtime import cpu_bf16_supported
 
 try:
-    from common import machine
+    from common import in_fresh_process, machine
 except ImportError:  # run as a module from the project root
-    from benchmarks.common import machine
+    from benchmarks.common import in_fresh_process, machine
 
 ROOT = Path(__file__).resolve().parent
 SHEEPRL_VENV = Path("/tmp/sheeprl-venv")
@@ -120,13 +120,9 @@ def bench_in_fresh_process(kind: str, name: str, amp: str | None, threads: int) 
     later configurations ran up to 7% slower (allocator and compile-cache state left by the
     earlier, larger models).
     """
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--threads", str(threads),
-           "--only", f"{kind}:{name}:{label(amp)}"]
-    run = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
-    for line in run.stdout.splitlines():
-        if line.startswith("RESULT "):
-            return json.loads(line[7:])
-    raise RuntimeError(f"benchmark of {kind} {name} {label(amp)} failed:\n{run.stderr[-4000:]}")
+    return in_fresh_process(__file__, ["--threads", str(threads), "--only",
+                                       f"{kind}:{name}:{label(amp)}"],
+                            f"benchmark of {kind} {name} {label(amp)}")
 
 
 def bench_one(spec: str, device: str) -> dict:

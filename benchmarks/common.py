@@ -11,6 +11,7 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import sys
 import time
 from importlib import metadata
@@ -85,3 +86,15 @@ def write_result(name: str, args: argparse.Namespace, headline: dict, detail: di
     print(f"headline: {json.dumps(headline)}")
     print(f"wrote {path}")
     return path
+
+
+def in_fresh_process(script: str, args: list[str], what: str) -> dict:
+    """Run ``script`` with ``args`` in a new Python process; return the JSON it prints on a
+    ``RESULT `` line (a fresh process per timed configuration keeps earlier models' allocator
+    and compile-cache state out of the figures)."""
+    run = subprocess.run([sys.executable, str(Path(script).resolve()), *args],
+                         capture_output=True, text=True, timeout=1800)
+    for line in run.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return json.loads(line[7:])
+    raise RuntimeError(f"{what} failed in its own process:\n{run.stderr[-4000:]}")

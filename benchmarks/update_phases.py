@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -30,12 +28,11 @@ from microdreamer.agent import Agent, AgentConfig
 
 try:
     from agent_speed import MATCHED, label, make_batch, precisions
-    from common import machine
+    from common import in_fresh_process, out_path, parser, write_result
 except ImportError:  # run as a module from the project root
     from benchmarks.agent_speed import MATCHED, label, make_batch, precisions
-    from benchmarks.common import machine
+    from benchmarks.common import in_fresh_process, out_path, parser, write_result
 
-ROOT = Path(__file__).resolve().parent
 PHASES = ("world_model_fwd", "imagination_fwd", "replay_value_fwd", "backward", "optimizer")
 PARTS = ("encoder_fwd", "filter_loop_fwd", "decoder_loss_fwd")
 
@@ -147,17 +144,6 @@ def measure(size: str, amp: str | None, updates: int) -> dict:
             "top_ops_profiled": top, "params": agent.num_params()["total"]}
 
 
-def in_fresh_process(size: str, amp: str | None, updates: int, threads: int) -> dict:
-    """:func:`measure` in a new Python process (as agent_speed times its configurations)."""
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--threads", str(threads),
-           "--only", f"{size}:{label(amp)}:{updates}"]
-    run = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
-    for line in run.stdout.splitlines():
-        if line.startswith("RESULT "):
-            return json.loads(line[7:])
-    raise RuntimeError(f"update_phases {size} {label(amp)} failed:\n{run.stderr[-4000:]}")
-
-
 def plot(results: dict, path: Path) -> None:
     """Stacked bar per configuration: seconds per phase."""
     import matplotlib
@@ -183,9 +169,8 @@ def plot(results: dict, path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """Measure each size and precision in a fresh process; write JSON and PNG."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="smoke run (< 1 min)")
-    ap.add_argument("--out", type=Path, default=None)
+    started = time.time()
+    ap = parser("update_phases", __doc__.splitlines()[0])
     ap.add_argument("--sizes", default=",".join(MATCHED), help="comma list of MATCHED sizes")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--only", default=None, help=argparse.SUPPRESS)  # size:precision:updates
@@ -203,7 +188,9 @@ def main(argv: list[str] | None = None) -> None:
     for size in sizes:
         for amp in precs:
             print(f"[update_phases] {size} {label(amp)} ...", flush=True)
-            res = in_fresh_process(size, amp, updates, args.threads)
+            res = in_fresh_process(__file__, ["--threads", str(args.threads), "--only",
+                                              f"{size}:{label(amp)}:{updates}"],
+                                   f"update_phases {size} {label(amp)}")
             results.setdefault(size, {})[label(amp)] = res
             print(f"  {res['s_per_update']:.3f} s/update  " + "  ".join(
                 f"{k} {v:.3f}" for k, v in res["phases_s"].items()), flush=True)
@@ -212,18 +199,8 @@ def main(argv: list[str] | None = None) -> None:
                              **{k: round(v, 3) for k, v in r["phases_s"].items()},
                              **{k: round(v, 3) for k, v in r["world_model_parts_s"].items()}}
                 for s, by in results.items() for p, r in by.items()}
-    report = {"headline": headline, "results": results,
-              "command": " ".join([Path(sys.argv[0]).name] + (argv or sys.argv[1:])),
-              "machine": machine(),
-              "versions": {"torch": torch.__version__, "numpy": np.__version__},
-              "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
-    out = args.out or ROOT / "results" / ("update_phases_quick.json" if args.quick
-                                          else "update_phases.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2))
-    plot(results, out.with_suffix(".png"))
-    print(f"[update_phases] wrote {out}")
-    print(json.dumps(headline, indent=2))
+    plot(results, out_path("update_phases", args).with_suffix(".png"))
+    write_result("update_phases", args, headline, results, started)
 
 
 if __name__ == "__main__":
