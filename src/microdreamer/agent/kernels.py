@@ -85,6 +85,14 @@ def _compiled_ready() -> bool:
     return True
 
 
+def _compile_for(*tensors: torch.Tensor) -> bool:
+    """Whether a call on ``tensors`` takes its compiled version: one of them is large
+    (:data:`COMPILE_MIN_NUMEL`), we are not inside an outer compile (which fuses the eager
+    version itself), and the compiled kernels are on."""
+    return (max(t.numel() for t in tensors) >= COMPILE_MIN_NUMEL
+            and not torch.compiler.is_compiling() and _compiled_ready())
+
+
 def _disable(err: Exception) -> None:
     reason = " ".join(str(err).split())[:300]
     warnings.warn(f"a compiled kernel failed ({type(err).__name__}: {reason}); "
@@ -157,9 +165,7 @@ class _EagerRMSNormSiLU(torch.autograd.Function):
 def rms_norm_silu(x: torch.Tensor, weight: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
     """``silu(rms_norm(x, weight))`` over the last axis, fused (see the module docstring)."""
     w = weight.to(x.dtype)
-    # inside a torch.compile'd update the outer compile fuses this op itself
-    if (x.numel() >= COMPILE_MIN_NUMEL and not torch.compiler.is_compiling()
-            and _compiled_ready()):
+    if _compile_for(x):
         c = x.shape[-1]
         flat = x.reshape(-1, c)  # a view for contiguous and channels_last-permuted maps
         try:
@@ -211,9 +217,7 @@ def image_mse(pred: torch.Tensor, img: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"prediction {tuple(pred.shape)} and image {tuple(img.shape)} differ")
     n = pred.shape[0]
     pred, img = pred.reshape(n, -1), img.reshape(n, -1)
-    compiled = (pred.numel() >= COMPILE_MIN_NUMEL and not torch.compiler.is_compiling()
-                and _compiled_ready())
-    if compiled:
+    if _compile_for(pred):
         try:
             return _ImageMSE.apply(pred, img, True)
         except Exception as err:  # noqa: BLE001 - any compile failure falls back to eager
@@ -236,8 +240,7 @@ class StaticCompiled:
         self.compiled: Callable[..., Any] | None = None
 
     def __call__(self, *args: torch.Tensor) -> Any:
-        if (max(a.numel() for a in args) >= COMPILE_MIN_NUMEL
-                and not torch.compiler.is_compiling() and _compiled_ready()):
+        if _compile_for(*args):
             if self.compiled is None:
                 # one graph per bound object (dynamo guards on it) and shape: a process
                 # that builds many agents (a benchmark, a sweep) would pass the default 8

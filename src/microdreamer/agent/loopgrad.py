@@ -17,6 +17,7 @@ from collections.abc import Iterable, Iterator
 import torch
 from torch import nn
 
+from .nets import block_matmul
 from .runtime import autocast_dtype
 
 
@@ -45,18 +46,13 @@ class _Deferred:
         """The layer's map without bias, block-diagonal when grouped."""
         if self.groups is None:
             return x @ self.w.t()
-        return self._blocks(x, self.w)
+        return block_matmul(x, self.w)
 
     def input_grad(self, g: torch.Tensor) -> torch.Tensor:
         """Gradient of :meth:`product` with respect to its input."""
         if self.groups is None:
             return g @ self.w
-        return self._blocks(g, self.w.transpose(1, 2))
-
-    def _blocks(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        n = x.shape[0]
-        y = torch.bmm(x.view(n, self.groups, -1).transpose(0, 1), w)
-        return y.transpose(0, 1).reshape(n, -1)
+        return block_matmul(g, self.w.transpose(1, 2))
 
 
 class _Collect(torch.autograd.Function):

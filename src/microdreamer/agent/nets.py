@@ -208,6 +208,13 @@ class MLP(nn.Module):
         return self.out(x) if self.out is not None else x
 
 
+def block_matmul(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """(N, g * i) @ block-diagonal (g, i, o) -> (N, g * o), one bmm over the g blocks."""
+    n = x.shape[0]
+    y = torch.bmm(x.view(n, w.shape[0], -1).transpose(0, 1), w)  # (g, N, o)
+    return y.transpose(0, 1).reshape(n, -1)
+
+
 class BlockLinear(nn.Module):
     """Block-diagonal linear map with ``groups`` independent blocks: (N, in) -> (N, out).
 
@@ -226,9 +233,7 @@ class BlockLinear(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.deferred is not None:
             return self.deferred(x)
-        n = x.shape[0]
-        x = x.view(n, self.groups, -1).transpose(0, 1)  # (g, N, in/g)
-        y = torch.bmm(x, self.weight).transpose(0, 1).reshape(n, -1)
+        y = block_matmul(x, self.weight)
         return y + self.bias if self.bias is not None else y
 
 
