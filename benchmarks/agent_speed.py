@@ -92,11 +92,22 @@ MATCHED = {
 }
 
 
+def matched_config(size: str, amp: str | None, **overrides: object) -> AgentConfig:
+    """Our agent's config at the dimensions of sheeprl's ``size``, batch 16 x 64."""
+    return AgentConfig.from_preset("tiny", **MATCHED[size], amp=amp, batch_size=16,
+                                   batch_length=64, **overrides)
+
+
+def image_agent(cfg: AgentConfig, device: str = "cpu") -> Agent:
+    """The benchmarked task's agent: a 64x64x3 uint8 image, 4 discrete actions."""
+    obs_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)})
+    return Agent(obs_space, gym.spaces.Discrete(4), cfg, device=device)
+
+
 def bench_config(cfg: AgentConfig, quick: bool, device: str, latency: bool = True,
                  updates: int = 3) -> dict:
     """Params, updates at 16 x 64 (and the preset's batch) and policy latency of one config."""
-    obs_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)})
-    agent = Agent(obs_space, gym.spaces.Discrete(4), cfg, device=device)
+    agent = image_agent(cfg, device)
     out: dict = {"params": agent.num_params(), "amp": cfg.amp, "config": cfg.to_dict()}
     if quick:
         out["update_preset_batch"] = time_updates(agent, 4, 16, 2, 10.0)
@@ -131,8 +142,7 @@ def bench_one(spec: str, device: str) -> dict:
     amp = None if prec == "fp32" else prec
     if kind == "preset":
         return bench_config(AgentConfig.from_preset(name, amp=amp), False, device)
-    cfg = AgentConfig.from_preset("tiny", **MATCHED[name], amp=amp, batch_size=16,
-                                  batch_length=64)
+    cfg = matched_config(name, amp)
     # on the CPU, where sheeprl is timed; 5 timed updates each side: the ratios are the
     # headline
     return bench_config(cfg, False, "cpu", latency=False, updates=5)

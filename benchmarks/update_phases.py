@@ -20,17 +20,23 @@ import json
 import time
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
 
-from microdreamer.agent import Agent, AgentConfig
+from microdreamer.agent import Agent
 
 try:
-    from agent_speed import MATCHED, label, make_batch, precisions
+    from agent_speed import MATCHED, image_agent, label, make_batch, matched_config, precisions
     from common import in_fresh_process, out_path, parser, write_result
 except ImportError:  # run as a module from the project root
-    from benchmarks.agent_speed import MATCHED, label, make_batch, precisions
+    from benchmarks.agent_speed import (
+        MATCHED,
+        image_agent,
+        label,
+        make_batch,
+        matched_config,
+        precisions,
+    )
     from benchmarks.common import in_fresh_process, out_path, parser, write_result
 
 PHASES = ("world_model_fwd", "imagination_fwd", "replay_value_fwd", "backward", "optimizer")
@@ -102,10 +108,7 @@ def count_gflop(size: str, amp: str | None, batch: dict) -> dict[str, float]:
     """
     from torch.utils.flop_counter import FlopCounterMode
 
-    cfg = AgentConfig.from_preset("tiny", **MATCHED[size], amp=amp, batch_size=16,
-                                  batch_length=64, fused_norm=False)
-    obs_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)})
-    agent = Agent(obs_space, gym.spaces.Discrete(4), cfg)
+    agent = image_agent(matched_config(size, amp, fused_norm=False))
     counter = FlopCounterMode(display=False)
     with counter:
         agent.train(batch)
@@ -117,10 +120,7 @@ def count_gflop(size: str, amp: str | None, batch: dict) -> dict[str, float]:
 
 def measure(size: str, amp: str | None, updates: int) -> dict:
     """All figures of one configuration (run inside its own process)."""
-    cfg = AgentConfig.from_preset("tiny", **MATCHED[size], amp=amp, batch_size=16,
-                                  batch_length=64)
-    obs_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)})
-    agent = Agent(obs_space, gym.spaces.Discrete(4), cfg)
+    agent = image_agent(matched_config(size, amp))
     batch = make_batch(16, 64, np.random.default_rng(0))
     agent.train(batch)  # warm-up: allocator, compiled kernels
     full = []
