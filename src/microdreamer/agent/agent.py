@@ -91,7 +91,7 @@ class Agent:
         if self.device.type == "cpu" and cfg.cpu_keep_memory:
             keep_freed_memory()
         kernels.use_compiled(cfg.fused_norm)
-        self._dynamics_step = kernels.StaticCompiled(self._imagine_step)
+        self._rollout = kernels.StaticCompiled(self._rollout_step)
         self._scaler = torch.amp.GradScaler("cuda") if self._amp == torch.float16 else None
         if cfg.compile:
             self.wm.encoder.compile()
@@ -222,32 +222,47 @@ class Agent:
         deter, stoch = rssm.img_step(deter, stoch, rssm.action_in(act))
         return deter, stoch, self.wm.feat(deter, stoch)
 
+    def _rollout_step(self, deter: torch.Tensor, stoch: torch.Tensor, feat: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sample an action at ``feat`` and imagine its step: (deter, stoch, feat, action)."""
+        act = self.actor.sample(self.actor.dist(feat))
+        return *self._imagine_step(deter, stoch, act), act
+
     def _imagine(self, deter: torch.Tensor, stoch: torch.Tensor, term: torch.Tensor
                  ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], torch.Tensor]:
         """Actor and critic losses from imagined rollouts starting at every posterior."""
         cfg, wm, actor, critic = self.cfg, self.wm, self.actor, self.critic
         backprop = cfg.backprop_dynamics and not self.discrete
         feats = [wm.feat(deter, stoch)]
-        acts, params = [], []
-        # Backprop: gradients flow through the (frozen) model into the actions. REINFORCE
-        # needs no graph through the dynamics, only the actor's, one evaluation per state.
-        # The no-grad step is compiled where it is large (kernels.StaticCompiled).
-        dynamics_ctx = contextlib.nullcontext if backprop else torch.no_grad
-        step = self._imagine_step if backprop else self._dynamics_step
-        with frozen(wm) if backprop else contextlib.nullcontext():
-            for _ in range(cfg.imag_horizon):
-                p = actor.dist(feats[-1])
-                with dynamics_ctx():
-                    act = actor.sample(p)
-                    deter, stoch, feat = step(deter, stoch, act)
-                feats.append(feat)
-                acts.append(act)
-                params.append(p)
+        acts = []
+        if backprop:
+            # gradients flow through the (frozen) model into the actions, so every step
+            # keeps its graph and its policy evaluation
+            params = []
+            with frozen(wm):
+                for _ in range(cfg.imag_horizon):
+                    params.append(actor.dist(feats[-1]))
+                    act = actor.sample(params[-1])
+                    deter, stoch, feat = self._imagine_step(deter, stoch, act)
+                    feats.append(feat)
+                    acts.append(act)
+        else:
+            # REINFORCE needs no graph through the rollout: it runs without one (compiled
+            # where large, kernels.StaticCompiled) and the policy is evaluated again with
+            # gradients on the whole trajectory at once, as the reference does
+            with torch.no_grad():
+                for _ in range(cfg.imag_horizon):
+                    deter, stoch, feat, act = self._rollout(deter, stoch, feats[-1])
+                    feats.append(feat)
+                    acts.append(act)
         feat = torch.stack(feats, 1)
         act = torch.stack(acts, 1)
-        stacked = tuple(torch.stack(x, 1) if x[0] is not None else None
-                        for x in zip(*params, strict=True))
-        logp, ent = actor.logp_entropy(stacked, act.detach())
+        if backprop:
+            dist = tuple(torch.stack(x, 1) if x[0] is not None else None
+                         for x in zip(*params, strict=True))
+        else:
+            dist = actor.dist(feat[:, :-1])
+        logp, ent = actor.logp_entropy(dist, act.detach())
 
         grad_ctx = frozen(wm) if backprop else torch.no_grad()
         with grad_ctx:
