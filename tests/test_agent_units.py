@@ -314,8 +314,8 @@ def test_config_errors_and_presets():
 
 
 def test_imagination_trains_the_actor_from_one_evaluation_per_state():
-    # REINFORCE: the rollout keeps the actor's graph, so the policy loss reaches the actor
-    # (and only the actor) although the dynamics ran without one
+    # REINFORCE: the rollout runs without a graph and the policy is evaluated again over
+    # the trajectory, so the policy loss reaches the actor (and only the actor)
     obs_space, act_space = _spaces(True)
     agent = Agent(obs_space, act_space, AgentConfig.from_preset("tiny", **SMALL))
     deter = torch.randn(4, agent.cfg.deter)

@@ -15,6 +15,7 @@ from torch import nn
 from . import kernels
 from .behavior import Actor, Critic, PercentileNorm, lambda_return
 from .nets import twohot_loss, twohot_mean
+from .onehot import OneHot
 from .optim import LaProp
 from .presets import AgentConfig
 from .runtime import cpu_bf16_supported, keep_freed_memory
@@ -215,18 +216,21 @@ class Agent:
             "is_terminal": self._tensor(batch["is_terminal"]).bool(),
         }
 
-    def _imagine_step(self, deter: torch.Tensor, stoch: torch.Tensor, act: torch.Tensor
+    def _imagine_step(self, deter: torch.Tensor, stoch: torch.Tensor, act: torch.Tensor,
+                      hot: OneHot | None = None
                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One imagined step after ``act``: (deter, stoch, feat)."""
+        """One imagined step after ``act``: (deter, stoch, feat). ``hot``: the one-hot map
+        of ``stoch`` (:mod:`.onehot`)."""
         rssm = self.wm.rssm
-        deter, stoch = rssm.img_step(deter, stoch, rssm.action_in(act))
+        deter, stoch = rssm.img_step(deter, stoch, rssm.action_in(act), hot)
         return deter, stoch, self.wm.feat(deter, stoch)
 
     def _rollout_step(self, deter: torch.Tensor, stoch: torch.Tensor, feat: torch.Tensor
                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Sample an action at ``feat`` and imagine its step: (deter, stoch, feat, action)."""
-        act = self.actor.sample(self.actor.dist(feat))
-        return *self._imagine_step(deter, stoch, act), act
+        hot = self.wm.onehot(feat)
+        act = self.actor.sample(self.actor.dist(feat, hot))
+        return *self._imagine_step(deter, stoch, act, None if hot is None else hot.tail()), act
 
     def _imagine(self, deter: torch.Tensor, stoch: torch.Tensor, term: torch.Tensor
                  ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], torch.Tensor]:
@@ -257,21 +261,23 @@ class Agent:
                     acts.append(act)
         feat = torch.stack(feats, 1)
         act = torch.stack(acts, 1)
+        hot = wm.onehot(feat)  # heads skip the zeros of the one-hot stoch where that pays
+        hot_t = None if hot is None else hot.rows(feat.shape[:2], slice(None, -1))
         if backprop:
             dist = tuple(torch.stack(x, 1) if x[0] is not None else None
                          for x in zip(*params, strict=True))
         else:
-            dist = actor.dist(feat[:, :-1])
+            dist = actor.dist(feat[:, :-1], hot_t)
         logp, ent = actor.logp_entropy(dist, act.detach())
 
         grad_ctx = frozen(wm) if backprop else torch.no_grad()
         with grad_ctx:
-            rew = twohot_mean(wm.reward(feat), wm.bins)
-            con = torch.sigmoid(wm.cont(feat).squeeze(-1).float())
+            rew = twohot_mean(wm.reward(feat, hot), wm.bins)
+            con = torch.sigmoid(wm.cont(feat, hot).squeeze(-1).float())
             con = torch.cat([(~term).float().unsqueeze(1), con[:, 1:]], 1)
             live = con * cfg.gamma  # discount folded into the continue probability
-            slow = critic.mean(torch.func.functional_call(critic, self.slow_critic,
-                                                          (feat.detach(),)))
+            slow = critic.mean(torch.func.functional_call(
+                critic, self.slow_critic, (feat.detach(),), {"onehot": hot}))
             ret = lambda_return(rew, live, slow, cfg.return_lambda)
             weight = (torch.cumprod(live, 1) / cfg.gamma).detach()
         self.retnorm.update(ret)
@@ -282,7 +288,7 @@ class Agent:
             policy = -(w * (adv + cfg.entropy * ent)).mean()
         else:
             policy = -(w * (logp * adv.detach() + cfg.entropy * ent)).mean()
-        logits = critic(feat.detach()[:, :-1])
+        logits = critic(feat.detach()[:, :-1], hot_t)
         ret_sg, slow_sg = ret.detach(), slow[:, :-1].detach()
         value = (w * (twohot_loss(logits, ret_sg, critic.bins)
                       + cfg.slow_reg * twohot_loss(logits, slow_sg, critic.bins))).mean()
@@ -297,14 +303,16 @@ class Agent:
         cfg, critic = self.cfg, self.critic
         feat = self.wm.feat(deters, stochs).detach()
         b, t = data["reward"].shape
+        hot = self.wm.onehot(feat)
         with torch.no_grad():
-            slow = critic.mean(torch.func.functional_call(critic, self.slow_critic, (feat,)))
+            slow = critic.mean(torch.func.functional_call(critic, self.slow_critic, (feat,),
+                                                          {"onehot": hot}))
             first = data["is_first"]
             # obs t is the last of its segment when obs t+1 starts a new episode
             last = torch.cat([first[:, 1:], torch.zeros_like(first[:, :1])], 1).float()
             live = (~data["is_terminal"]).float() * cfg.gamma
             ret = lambda_return(data["reward"], live, boot.view(b, t), cfg.return_lambda, last)
-        logits = critic(feat[:, :-1])
+        logits = critic(feat[:, :-1], None if hot is None else hot.rows((b, t), slice(None, -1)))
         w = 1.0 - last[:, :-1]
         loss = twohot_loss(logits, ret, critic.bins) + cfg.slow_reg * twohot_loss(
             logits, slow[:, :-1], critic.bins)

@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .nets import MLP, sample_onehot, twohot_bins, twohot_mean, unimix_logits
+from .onehot import OneHot
 from .presets import AgentConfig
 
 
@@ -72,9 +73,11 @@ class Actor(nn.Module):
         out = act_dim if discrete else 2 * act_dim
         self.net = MLP(feat, cfg.units, cfg.mlp_layers, out=out, norm=cfg.norm)
 
-    def dist(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Discrete: (log-probs, None); continuous: (mean, std)."""
-        x = self.net(feat).float()
+    def dist(self, feat: torch.Tensor, onehot: OneHot | None = None
+             ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Discrete: (log-probs, None); continuous: (mean, std). ``onehot``: see
+        :class:`~.nets.MLP`."""
+        x = self.net(feat, onehot).float()
         if self.discrete:
             return unimix_logits(x, self.cfg.unimix), None
         mean, std = x.chunk(2, -1)
@@ -117,9 +120,9 @@ class Critic(nn.Module):
                        outscale=0.0)
         self.register_buffer("bins", twohot_bins(cfg.bins), persistent=False)
 
-    def forward(self, feat: torch.Tensor) -> torch.Tensor:
-        """Logits (..., bins)."""
-        return self.net(feat)
+    def forward(self, feat: torch.Tensor, onehot: OneHot | None = None) -> torch.Tensor:
+        """Logits (..., bins). ``onehot``: see :class:`~.nets.MLP`."""
+        return self.net(feat, onehot)
 
     def mean(self, logits: torch.Tensor) -> torch.Tensor:
         """Expected value from logits."""

@@ -14,6 +14,8 @@ from torch import nn
 
 from .convs import StridedConv2d, StridedConvTranspose2d
 from .kernels import rms_norm_silu
+from .onehot import OneHot, onehot_linear
+from .onehot import pays as onehot_pays
 from .runtime import autocast_dtype
 
 
@@ -162,16 +164,20 @@ class ChannelNormAct(NormAct):
 
 
 class Linear(nn.Linear):
-    """``nn.Linear`` that can defer its weight gradient over an unrolled loop.
+    """``nn.Linear`` that can defer its weight gradient over an unrolled loop and skip the
+    zeros of a one-hot input tail.
 
-    See :func:`~.loopgrad.deferred_weight_grads`, which sets :attr:`deferred`.
+    See :func:`~.loopgrad.deferred_weight_grads`, which sets :attr:`deferred`, and
+    :mod:`.onehot` for ``onehot``.
     """
 
     deferred = None
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, onehot: OneHot | None = None) -> torch.Tensor:
         if self.deferred is not None:
             return self.deferred(x)
+        if onehot is not None and onehot_pays(x):
+            return onehot_linear(x, self.weight, self.bias, onehot)
         return super().forward(x)
 
 
@@ -184,8 +190,8 @@ class Dense(nn.Module):
         init_linear_(self.linear.weight)
         self.act = NormAct(out, norm)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.act(self.linear(x))
+    def forward(self, x: torch.Tensor, onehot: OneHot | None = None) -> torch.Tensor:
+        return self.act(self.linear(x, onehot))
 
 
 class MLP(nn.Module):
@@ -199,13 +205,15 @@ class MLP(nn.Module):
         self.layers = nn.Sequential(*[Dense(a, b, norm) for a, b in pairs])
         self.out = None
         if out is not None:
-            self.out = nn.Linear(dims[-1], out)
+            self.out = Linear(dims[-1], out)
             init_linear_(self.out.weight, outscale)
             nn.init.zeros_(self.out.bias)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.layers(x)
-        return self.out(x) if self.out is not None else x
+    def forward(self, x: torch.Tensor, onehot: OneHot | None = None) -> torch.Tensor:
+        """``onehot``: where the ones of ``x``'s one-hot tail are, if it has one."""
+        for layer in self.layers:
+            x, onehot = layer(x, onehot), None
+        return self.out(x, onehot) if self.out is not None else x
 
 
 def block_matmul(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:

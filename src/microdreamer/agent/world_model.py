@@ -28,6 +28,8 @@ from .nets import (
     twohot_loss,
     unimix_logits,
 )
+from .onehot import OneHot
+from .onehot import pays as onehot_pays
 from .presets import AgentConfig
 from .runtime import autocast_dtype
 
@@ -201,17 +203,18 @@ class RSSM(nn.Module):
         """Embedding half of the posterior's first layer (batched outside the loop)."""
         return self.post_e(embed)
 
-    def core(self, deter: torch.Tensor, stoch: torch.Tensor, act_in: torch.Tensor
-             ) -> torch.Tensor:
-        """One deterministic step h_t = f(h_{t-1}, z_{t-1}, a_{t-1})."""
+    def core(self, deter: torch.Tensor, stoch: torch.Tensor, act_in: torch.Tensor,
+             hot: OneHot | None = None) -> torch.Tensor:
+        """One deterministic step h_t = f(h_{t-1}, z_{t-1}, a_{t-1}); ``hot``: the one-hot
+        map of ``stoch`` where known (:mod:`.onehot`)."""
         n = deter.shape[0]
         if self.kind == "block":
-            x = torch.cat([self.in_deter(deter), self.in_stoch(stoch), act_in], -1)
+            x = torch.cat([self.in_deter(deter), self.in_stoch(stoch, hot), act_in], -1)
             x = self.hid_norm.silu(self.hid_x(x) + self.hid_d(deter))
             gates = self.gru(x).view(n, self.blocks, 3, -1)
             reset, cand, update = (gates[:, :, i].reshape(n, -1) for i in range(3))
         else:
-            x = self.in_norm.silu(self.in_stoch(stoch) + act_in)
+            x = self.in_norm.silu(self.in_stoch(stoch, hot) + act_in)
             gates = self.gru_norm(self.gru_x(x) + self.gru_d(deter))
             reset, cand, update = gates.chunk(3, -1)
         reset = torch.sigmoid(reset)
@@ -265,10 +268,10 @@ class RSSM(nn.Module):
                 logps.append(logp)
         return torch.stack(deters, 1), torch.stack(stochs, 1), torch.stack(logps, 1)
 
-    def img_step(self, deter: torch.Tensor, stoch: torch.Tensor, act_in: torch.Tensor
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        """One imagined step from the prior."""
-        deter = self.core(deter, stoch, act_in)
+    def img_step(self, deter: torch.Tensor, stoch: torch.Tensor, act_in: torch.Tensor,
+                 hot: OneHot | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """One imagined step from the prior (``hot``: see :meth:`core`)."""
+        deter = self.core(deter, stoch, act_in, hot)
         return deter, self.sample(self.prior_logp(deter))
 
 
@@ -298,6 +301,13 @@ class WorldModel(nn.Module):
         if dtype is not None:
             deter, stoch = deter.to(dtype), stoch.to(dtype)
         return torch.cat([deter, stoch], -1)
+
+    def onehot(self, feat: torch.Tensor) -> OneHot | None:
+        """Where the ones of ``feat``'s stoch part are, for heads that can skip its zeros
+        (:mod:`.onehot`); None where that does not pay."""
+        if not onehot_pays(feat):
+            return None
+        return OneHot.of(feat, self.cfg.stoch, self.cfg.classes)
 
     def loss(self, obs: dict[str, torch.Tensor], action: torch.Tensor, reward: torch.Tensor,
              is_first: torch.Tensor, is_terminal: torch.Tensor
