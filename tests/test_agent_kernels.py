@@ -138,3 +138,26 @@ def test_static_compiled_only_for_large_inputs_with_eager_fallback(compiled):
     torch.testing.assert_close(out, step(big))
     assert not kernels._state["enabled"]  # every compiled kernel is off from then on
     torch.testing.assert_close(fn(big), step(big))
+
+
+@needs_compiler
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_compiled_relayouts_equal_eager_and_keep_channels_last(compiled, dtype):
+    from microdreamer.agent import convs, nets
+
+    img = torch.randint(0, 256, (96, 64, 64, 3), dtype=torch.uint8)
+    assert img.numel() >= kernels.COMPILE_MIN_NUMEL
+    got = nets._scaled_pixels_compiled(img, dtype)
+    assert got.dtype == dtype and got.is_contiguous(memory_format=torch.channels_last)
+    want = img.permute(0, 3, 1, 2).double() / 255 - 0.5
+    atol = 1e-6 if dtype == torch.float32 else 2e-3
+    torch.testing.assert_close(got.double(), want, rtol=0, atol=atol)
+    # the sub-pixel deconv's depth-to-space + bias against oneDNN's transposed conv
+    x = torch.randn(96, 8, 32, 32).contiguous(memory_format=torch.channels_last)
+    w, b = torch.randn(8, 3, 4, 4), torch.randn(3)
+    got = convs.subpixel_conv_transpose(x.to(dtype), w.to(dtype), b.to(dtype))
+    assert convs._phases_to_image_compiled.compiled is not None
+    assert got.is_contiguous(memory_format=torch.channels_last)
+    want = F.conv_transpose2d(x.double(), w.double(), b.double(), 2, 1)
+    tol = dict(rtol=0, atol=1e-4) if dtype == torch.float32 else dict(rtol=2e-2, atol=0.1)
+    torch.testing.assert_close(got.double(), want, **tol)

@@ -228,19 +228,20 @@ def image_mse(pred: torch.Tensor, img: torch.Tensor) -> torch.Tensor:
 class StaticCompiled:
     """``fn`` compiled for static shapes on its first large call, eager otherwise.
 
-    For whole no-grad steps over fixed-size batches (the imagination step: 1024 states at
-    batch 16x64), where inductor fuses the elementwise ops between the GEMMs. "Large" means
-    an argument of :data:`COMPILE_MIN_NUMEL` elements or more, for the reason given there;
-    each new shape compiles once (seconds). A compile failure warns and switches all
-    compiled kernels off.
+    For no-grad work over fixed-size batches: whole steps (the imagination step: 1024
+    states at batch 16x64), where inductor fuses the elementwise ops between the GEMMs, and
+    strided relayouts of large maps, which it does in one pass. "Large" means a tensor
+    argument of :data:`COMPILE_MIN_NUMEL` elements or more, for the reason given there;
+    each new shape (and non-tensor argument) compiles once (seconds). A compile failure
+    warns and switches all compiled kernels off.
     """
 
     def __init__(self, fn: Callable[..., Any]) -> None:
         self.fn = fn
         self.compiled: Callable[..., Any] | None = None
 
-    def __call__(self, *args: torch.Tensor) -> Any:
-        if _compile_for(*args):
+    def __call__(self, *args: Any) -> Any:
+        if _compile_for(*[a for a in args if isinstance(a, torch.Tensor)]):
             if self.compiled is None:
                 # one graph per bound object (dynamo guards on it) and shape: a process
                 # that builds many agents (a benchmark, a sweep) would pass the default 8

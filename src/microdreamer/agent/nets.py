@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .convs import StridedConv2d, StridedConvTranspose2d
-from .kernels import rms_norm_silu
+from .kernels import StaticCompiled, rms_norm_silu
 from .onehot import OneHot, onehot_linear
 from .onehot import pays as onehot_pays
 from .runtime import autocast_dtype
@@ -254,6 +254,15 @@ def cnn_stages(size: int, mults: tuple[int, ...], min_res: int = 4) -> int:
     return min(stages, len(mults))
 
 
+def _scaled_pixels(img: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """(N, H, W, C) pixels in [0, 255] -> (N, C, H, W) in [-0.5, 0.5] as a view of NHWC
+    memory: channels_last, which the oneDNN convs prefer on CPU."""
+    return img.permute(0, 3, 1, 2).to(dtype) * (1.0 / 255.0) - 0.5
+
+
+_scaled_pixels_compiled = StaticCompiled(_scaled_pixels)
+
+
 class ConvEncoder(nn.Module):
     """Stride-2 convs with channel norm + SiLU; uint8 NHWC image(s) in, flat features out."""
 
@@ -275,12 +284,11 @@ class ConvEncoder(nn.Module):
 
     def forward(self, img: torch.Tensor) -> torch.Tensor:
         """img: (N, H, W, C) uint8 or float in [0, 255]."""
-        # NHWC -> NCHW as a view: the result is channels_last in memory, which the
-        # oneDNN convs prefer on CPU. Scaled in the autocast dtype, which the conv casts
-        # to anyway: 2-byte passes instead of float32 ones (34 -> 5 ms per 1024 images).
+        # Scaled in the autocast dtype, which the conv casts to anyway: 2-byte passes
+        # instead of float32 ones (34 -> 15 ms per 1024 images), one compiled pass for
+        # large batches (2 ms).
         dtype = autocast_dtype(img.device.type) or torch.float32
-        x = img.permute(0, 3, 1, 2).to(dtype).mul(1.0 / 255.0).sub_(0.5)
-        return self.net(x).flatten(1)
+        return self.net(_scaled_pixels_compiled(img, dtype)).flatten(1)
 
 
 class ConvDecoder(nn.Module):
