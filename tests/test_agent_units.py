@@ -174,12 +174,25 @@ def test_laprop_first_step_and_agc():
     opt.step()
     # first step: nu_hat = g^2, so the update is lr * sign(g)
     assert torch.allclose(p.detach(), torch.tensor([0.9, -1.9, 3.0]))
-    # adaptive clipping scales the gradient to agc * |p| before normalisation
-    q = torch.nn.Parameter(torch.tensor([3.0, 4.0]))  # |q| = 5
-    opt = LaProp([q], lr=1.0, agc=0.3, warmup=0)
-    q.grad = torch.tensor([30.0, 40.0])  # |g| = 50 > 0.3 * 5
-    opt.step()
-    assert torch.allclose(q.grad, torch.tensor([0.9, 1.2]))
+    # adaptive clipping scales each tensor's gradient to at most agc * max(pmin, |p|)
+    # before normalisation: the same steps as LaProp without clipping on clipped gradients
+    gen = torch.Generator().manual_seed(0)
+    params = [torch.nn.Parameter(torch.randn(4, 3, generator=gen)),
+              torch.nn.Parameter(torch.zeros(5))]  # |p| = 0: pmin bounds the clip
+    refs = [torch.nn.Parameter(p.detach().clone()) for p in params]
+    opt = LaProp(params, lr=0.01, agc=0.3, pmin=1e-3, warmup=0)
+    ref_opt = LaProp(refs, lr=0.01, agc=0.0, warmup=0)
+    for scale in (10.0, 0.01, 3.0):  # clipped, not clipped, clipped
+        for p, r in zip(params, refs, strict=True):
+            g = scale * torch.randn(p.shape, generator=gen)
+            p.grad = g.clone()
+            bound = 0.3 * max(1e-3, float(r.detach().norm()))
+            r.grad = g * min(1.0, bound / float(g.norm()))
+        opt.step()
+        ref_opt.step()
+        for p, r in zip(params, refs, strict=True):
+            torch.testing.assert_close(p.detach(), r.detach(), rtol=1e-5, atol=1e-7)
+    assert not torch.equal(params[0].grad, refs[0].grad)  # the gradient itself is kept
     # warm-up: the learning rate ramps linearly
     r = torch.nn.Parameter(torch.zeros(1))
     opt = LaProp([r], lr=1.0, agc=0.0, warmup=4)
