@@ -46,23 +46,32 @@ _state: dict[str, object] = {"enabled": False, "fwd": None, "bwd": None,
 
 
 def _forward_math(x: torch.Tensor, w: torch.Tensor, eps: float
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Output, the (N, 1) float32 inverse RMS and, for 16-bit inputs, the sigmoid.
+
+    The sigmoid's exp is most of these kernels' time; for bf16 maps keeping it (2 bytes per
+    element) beats recomputing it in the backward (fwd+bwd of a (1M, 32) map: 36 -> 29 ms);
+    in float32 the extra 4-byte pass costs what the exp saves, so it is recomputed.
+    """
     xf = x.float()
     r = torch.rsqrt(xf.square().mean(-1, keepdim=True) + eps)
-    return F.silu(xf * r * w.float()).to(x.dtype), r
+    u = xf * r * w.float()
+    s = torch.sigmoid(u)
+    return (u * s).to(x.dtype), r, (None if x.dtype == torch.float32 else s.to(x.dtype))
 
 
-def _backward_math(g: torch.Tensor, x: torch.Tensor, r: torch.Tensor, w: torch.Tensor
-                   ) -> tuple[torch.Tensor, torch.Tensor]:
+def _backward_math(g: torch.Tensor, x: torch.Tensor, r: torch.Tensor, w: torch.Tensor,
+                   s: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Input gradient and the float32 per-row terms of the weight gradient (sum over rows).
 
-    The row sum is left to aten: fused with the per-row reductions, inductor wrote a float32
-    copy of the map and then summed it slowly (1.4-2.5x slower on the conv maps in all).
+    ``s``: the forward's sigmoid where it kept one. The row sum is left to aten: fused with
+    the per-row reductions, inductor wrote a float32 copy of the map and then summed it
+    slowly (1.4-2.5x slower on the conv maps in all).
     """
     n = x.float() * r
     wf = w.float()
     u = n * wf
-    s = torch.sigmoid(u)
+    s = torch.sigmoid(u) if s is None else s.float()
     gu = g.float() * s * (1.0 + u * (1.0 - s))  # d silu(u) / du
     gn = gu * wf
     m = (gn * n).mean(-1, keepdim=True)
@@ -113,29 +122,29 @@ def _column_sum(p: torch.Tensor) -> torch.Tensor:
 
 
 class _CompiledRMSNormSiLU(torch.autograd.Function):
-    """2-D input (N, C); saves x and the (N, 1) float32 inverse RMS."""
+    """2-D input (N, C); saves x, the (N, 1) float32 inverse RMS and the 16-bit sigmoid."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, w: torch.Tensor, eps: float) -> torch.Tensor:
         # plain detached tensors: dynamo guards on parameters, views and requires_grad
         # would otherwise recompile per layer
         x, w = x.detach(), w.detach()
-        y, r = _state["fwd"](x, w, eps)
-        ctx.save_for_backward(x, r, w)
+        y, r, s = _state["fwd"](x, w, eps)
+        ctx.save_for_backward(x, r, w, s)
         return y
 
     @staticmethod
     def backward(ctx, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, None]:
-        x, r, w = ctx.saved_tensors
+        x, r, w, s = ctx.saved_tensors
         g = g.detach().contiguous()
         gx = None
         if _state["enabled"]:
             try:
-                gx, gw_rows = _state["bwd"](g, x, r, w)
+                gx, gw_rows = _state["bwd"](g, x, r, w, s)
             except Exception as err:  # noqa: BLE001 - a compile failure falls back to eager
                 _disable(err)
         if gx is None:
-            gx, gw_rows = _backward_math(g, x, r, w)
+            gx, gw_rows = _backward_math(g, x, r, w, s)
         return gx, _column_sum(gw_rows).to(w.dtype), None
 
 
