@@ -25,6 +25,7 @@ from microdreamer.agent.nets import (
     twohot_loss,
     twohot_mean,
     unimix_logits,
+    unimix_probs,
 )
 from microdreamer.agent.optim import LaProp
 from microdreamer.agent.runtime import cpu_bf16_supported, keep_freed_memory
@@ -76,13 +77,13 @@ def test_unimix():
     probs = unimix_logits(logits, 0.01).exp()
     assert torch.allclose(probs, torch.tensor([[0.9925, 0.0025, 0.0025, 0.0025]]), atol=1e-6)
     assert torch.allclose(unimix_logits(logits, 0.0).exp(), logits.softmax(-1))
+    assert torch.allclose(unimix_probs(logits, 0.01), probs)
 
 
 def test_sample_onehot_frequencies_and_straight_through():
     torch.manual_seed(0)
     probs = torch.tensor([0.5, 0.0025, 0.2, 0.2975, 0.0])
-    logp = torch.log(probs).expand(200_000, 2, 5)
-    sample = sample_onehot(logp)
+    sample = sample_onehot(probs.expand(200_000, 2, 5))
     assert torch.equal(sample.sum(-1), torch.ones(200_000, 2))
     assert set(sample.unique().tolist()) == {0.0, 1.0}
     freq = sample.mean(0)
@@ -92,14 +93,14 @@ def test_sample_onehot_frequencies_and_straight_through():
     # straight-through: forward value is the one-hot, gradient is that of the probabilities
     logits = torch.randn(3, 4, 6, requires_grad=True)
     lp = torch.log_softmax(logits, -1)
-    st = sample_onehot(lp)
+    st = sample_onehot(lp.exp())
     assert torch.allclose(st.detach().sum(-1), torch.ones(3, 4))
     weights = torch.randn(3, 4, 6)
     grad = torch.autograd.grad((st * weights).sum(), logits, retain_graph=True)[0]
     ref = torch.autograd.grad((lp.exp() * weights).sum(), logits)[0]
     assert torch.allclose(grad, ref, atol=1e-6)
     with torch.no_grad():
-        assert sample_onehot(lp).grad_fn is None
+        assert sample_onehot(lp.exp()).grad_fn is None
 
 
 def test_kl_value_free_bits_and_balancing():

@@ -94,7 +94,7 @@ class Actor(nn.Module):
         if self.discrete:
             if greedy:
                 return F.one_hot(a.argmax(-1), self.act_dim).float()
-            return sample_onehot(a, straight_through=False)
+            return sample_onehot(a.exp(), straight_through=False)
         if greedy:
             return a
         return (a + b * torch.randn_like(a)).clamp(-1.0, 1.0)

@@ -68,28 +68,35 @@ def twohot_loss(logits: torch.Tensor, target: torch.Tensor, bins: torch.Tensor) 
 
 
 # --------------------------------------------------------------------------- categoricals
+def unimix_probs(logits: torch.Tensor, unimix: float) -> torch.Tensor:
+    """(1 - unimix) * softmax(logits) + unimix * uniform."""
+    probs = torch.softmax(logits, -1)
+    if unimix <= 0.0:
+        return probs
+    return (1.0 - unimix) * probs + unimix / logits.shape[-1]
+
+
 def unimix_logits(logits: torch.Tensor, unimix: float) -> torch.Tensor:
     """Log-probabilities of (1 - unimix) * softmax(logits) + unimix * uniform."""
     if unimix <= 0.0:
         return torch.log_softmax(logits, -1)
-    probs = torch.softmax(logits, -1)
-    probs = (1.0 - unimix) * probs + unimix / logits.shape[-1]
-    return torch.log(probs)
+    return torch.log(unimix_probs(logits, unimix))
 
 
-def sample_onehot(logp: torch.Tensor, straight_through: bool = True) -> torch.Tensor:
-    """Sample a one-hot from log-probabilities, with straight-through gradients.
+def sample_onehot(probs: torch.Tensor, straight_through: bool = True) -> torch.Tensor:
+    """Sample a one-hot from probabilities over the last axis, with straight-through
+    gradients.
 
     Inverse-CDF sampling: one uniform per categorical (Gumbel-max needs one per class, and
     on a (1024, 32, 32) imagination step it cost 4x as much). The straight-through term is
-    only built when a gradient can flow.
+    only built when a gradient can flow. Taking probabilities, not log-probabilities,
+    spares the imagination's prior a log and an exp per class.
     """
-    probs = logp.exp()
     cdf = probs.cumsum(-1)
     u = torch.rand_like(cdf[..., :1]) * cdf[..., -1:]  # < cdf[..., -1], so one bin is hit
     reached = cdf >= u
-    onehot = (reached & ~F.pad(reached[..., :-1], (1, 0))).to(logp.dtype)  # the first one
-    if straight_through and torch.is_grad_enabled() and logp.requires_grad:
+    onehot = (reached & ~F.pad(reached[..., :-1], (1, 0))).to(probs.dtype)  # the first one
+    if straight_through and torch.is_grad_enabled() and probs.requires_grad:
         onehot = onehot + probs - probs.detach()
     return onehot
 

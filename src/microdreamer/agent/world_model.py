@@ -27,6 +27,7 @@ from .nets import (
     twohot_bins,
     twohot_loss,
     unimix_logits,
+    unimix_probs,
 )
 from .onehot import OneHot
 from .onehot import pays as onehot_pays
@@ -222,11 +223,13 @@ class RSSM(nn.Module):
         update = torch.sigmoid(update - 1.0)
         return update * cand + (1.0 - update) * deter
 
+    def _prior_logits(self, deter: torch.Tensor) -> torch.Tensor:
+        logits = self.prior_net(deter).float()
+        return logits.view(*deter.shape[:-1], -1, self.cfg.classes)
+
     def prior_logp(self, deter: torch.Tensor) -> torch.Tensor:
         """Prior log-probs (..., S, C) with unimix."""
-        logits = self.prior_net(deter).float()
-        return unimix_logits(logits.view(*deter.shape[:-1], -1, self.cfg.classes),
-                             self.cfg.unimix)
+        return unimix_logits(self._prior_logits(deter), self.cfg.unimix)
 
     def post_logp(self, deter: torch.Tensor, emb_in: torch.Tensor) -> torch.Tensor:
         """Posterior log-probs (N, S, C) with unimix."""
@@ -236,8 +239,8 @@ class RSSM(nn.Module):
                              self.cfg.unimix)
 
     def sample(self, logp: torch.Tensor) -> torch.Tensor:
-        """Straight-through one-hot sample, flattened to (..., S*C)."""
-        return sample_onehot(logp).flatten(-2)
+        """Straight-through one-hot sample from log-probs, flattened to (..., S*C)."""
+        return sample_onehot(logp.exp()).flatten(-2)
 
     def loop_layers(self) -> list[nn.Module]:
         """The linear layers run once per step of :meth:`observe` (inputs projected
@@ -272,7 +275,8 @@ class RSSM(nn.Module):
                  hot: OneHot | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """One imagined step from the prior (``hot``: see :meth:`core`)."""
         deter = self.core(deter, stoch, act_in, hot)
-        return deter, self.sample(self.prior_logp(deter))
+        probs = unimix_probs(self._prior_logits(deter), self.cfg.unimix)
+        return deter, sample_onehot(probs).flatten(-2)
 
 
 class WorldModel(nn.Module):
