@@ -82,13 +82,14 @@ class _StridedConv(torch.autograd.Function):
     def backward(ctx, gy: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         x, w = ctx.saved_tensors
         transposed, pad, outpad, gemm_wgrad, has_bias = ctx.conf
-        mask = [ctx.needs_input_grad[0], not gemm_wgrad, has_bias]
-        gx = gw = gb = None
+        mask = [ctx.needs_input_grad[0], not gemm_wgrad, False]
+        gx = gw = None
         if any(mask):
-            bias_sizes = [w.shape[1 if transposed else 0]] if has_bias else None
-            gx, gw, gb = torch.ops.aten.convolution_backward(
-                gy, x, w, bias_sizes, [2, 2], [pad, pad], [1, 1], transposed,
-                [outpad, outpad], 1, mask)
+            gx, gw, _ = torch.ops.aten.convolution_backward(
+                gy, x, w, None, [2, 2], [pad, pad], [1, 1], transposed, [outpad, outpad], 1,
+                mask)
+        # a plain sum: oneDNN's bias gradient of the 3-channel image took 20 of 35 ms (bf16)
+        gb = gy.sum((0, 2, 3)) if has_bias else None
         if gemm_wgrad:
             k = w.shape[-1]
             if transposed:  # w (Cin, Cout, k, k): input pixels against patches of gy
