@@ -262,7 +262,8 @@ class Agent:
         feat = torch.stack(feats, 1)
         act = torch.stack(acts, 1)
         hot = wm.onehot(feat)  # heads skip the zeros of the one-hot stoch where that pays
-        hot_t = None if hot is None else hot.rows(feat.shape[:2], slice(None, -1))
+        hot_t, hot_next = (None, None) if hot is None else (
+            hot.rows(feat.shape[:2], slice(None, -1)), hot.rows(feat.shape[:2], slice(1, None)))
         if backprop:
             dist = tuple(torch.stack(x, 1) if x[0] is not None else None
                          for x in zip(*params, strict=True))
@@ -272,9 +273,12 @@ class Agent:
 
         grad_ctx = frozen(wm) if backprop else torch.no_grad()
         with grad_ctx:
-            rew = twohot_mean(wm.reward(feat, hot), wm.bins)
-            con = torch.sigmoid(wm.cont(feat, hot).squeeze(-1).float())
-            con = torch.cat([(~term).float().unsqueeze(1), con[:, 1:]], 1)
+            # reward and continuation of the imagined steps only: the start state's are
+            # the replay's (its reward is not used, its continuation is the batch's)
+            nxt = feat[:, 1:]
+            rew = F.pad(twohot_mean(wm.reward(nxt, hot_next), wm.bins), (1, 0))
+            con = torch.sigmoid(wm.cont(nxt, hot_next).squeeze(-1).float())
+            con = torch.cat([(~term).float().unsqueeze(1), con], 1)
             live = con * cfg.gamma  # discount folded into the continue probability
             slow = critic.mean(torch.func.functional_call(
                 critic, self.slow_critic, (feat.detach(),), {"onehot": hot}))
@@ -293,7 +297,7 @@ class Agent:
         value = (w * (twohot_loss(logits, ret_sg, critic.bins)
                       + cfg.slow_reg * twohot_loss(logits, slow_sg, critic.bins))).mean()
         metrics = {"imag_ret": ret_sg.mean(), "ret_scale": scale, "adv": adv.detach().mean(),
-                   "actor_ent": ent.detach().mean(), "imag_rew": rew.detach().mean(),
+                   "actor_ent": ent.detach().mean(), "imag_rew": rew[:, 1:].detach().mean(),
                    "value": slow.mean()}
         return {"policy": policy, "value": value}, metrics, ret_sg[:, 0]
 
