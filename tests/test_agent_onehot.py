@@ -73,12 +73,22 @@ def test_gather_pays_only_for_float32_cpu_features_without_gradient():
     assert not pays(torch.zeros(2, 3, dtype=torch.float64))
     with torch.autocast("cpu", dtype=torch.bfloat16):
         assert not pays(torch.zeros(2, 3))
+    # and only for one-hots sparse enough (MIN_CLASSES): with few classes the GEMM is faster
+    obs = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (16, 16, 3), np.uint8)})
+    for classes, used in ((4, False), (16, True)):
+        cfg = AgentConfig.from_preset("tiny", deter=16, hidden=8, units=8, cnn_depth=2,
+                                      classes=classes, stoch=2, blocks=2)
+        wm = Agent(obs, gym.spaces.Discrete(2), cfg).wm
+        feat = torch.cat([torch.randn(3, 16), F.one_hot(torch.zeros(3, 2).long(),
+                                                         classes).float().flatten(1)], 1)
+        assert (wm.onehot(feat) is not None) == used, classes
 
 
 def test_an_update_with_the_gather_equals_the_dense_update(monkeypatch):
+    assert world_model.MIN_CLASSES <= 16
     obs = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (16, 16, 3), np.uint8)})
     cfg = AgentConfig.from_preset("tiny", deter=64, hidden=32, units=32, cnn_depth=4,
-                                  classes=4, stoch=4, blocks=2, warmup=0)
+                                  classes=16, stoch=4, blocks=2, warmup=0)
     rng = np.random.default_rng(0)
     b, t = 3, 6
     batch = {"image": rng.integers(0, 256, (b, t, 16, 16, 3), dtype=np.uint8),

@@ -10,9 +10,9 @@ part, an embedding bag over the transposed index, 20 ms against 42. The result i
 same function (the sums differ only in float rounding order).
 
 Only used where it pays and is exact: float32 maths on the CPU (bf16 GEMMs run ~10x faster
-there and gain nothing) and one-hot parts that need no gradient (imagination states, the
-replay value's detached features). The world model's heads, whose straight-through
-gradient reaches the one-hot, stay dense.
+there and gain nothing), at least :data:`MIN_CLASSES` classes, and one-hot parts that need
+no gradient (imagination states, the replay value's detached features). The world model's
+heads, whose straight-through gradient reaches the one-hot, stay dense.
 """
 
 from __future__ import annotations
@@ -21,6 +21,11 @@ import torch
 import torch.nn.functional as F
 
 from .runtime import autocast_dtype
+
+# The gather replaces a GEMM over all classes by a sum over one per latent, which pays
+# once the one-hot is sparse enough: per update (dev CPU, 2 threads) 1-2% faster with 16
+# classes (the tiny preset), 2-3% slower with 4 or 8 (size1m, the learning tests).
+MIN_CLASSES = 16
 
 
 class OneHot:

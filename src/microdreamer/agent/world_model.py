@@ -29,7 +29,7 @@ from .nets import (
     unimix_logits,
     unimix_probs,
 )
-from .onehot import OneHot
+from .onehot import MIN_CLASSES, OneHot
 from .onehot import pays as onehot_pays
 from .presets import AgentConfig
 from .runtime import autocast_dtype
@@ -309,7 +309,7 @@ class WorldModel(nn.Module):
     def onehot(self, feat: torch.Tensor) -> OneHot | None:
         """Where the ones of ``feat``'s stoch part are, for heads that can skip its zeros
         (:mod:`.onehot`); None where that does not pay."""
-        if not onehot_pays(feat):
+        if self.cfg.classes < MIN_CLASSES or not onehot_pays(feat):
             return None
         return OneHot.of(feat, self.cfg.stoch, self.cfg.classes)
 
