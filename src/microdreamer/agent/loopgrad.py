@@ -29,6 +29,11 @@ class _Deferred:
         self.dtype = autocast_dtype(weight.device.type) or weight.dtype
         self.weight, self.bias, self.groups = weight, bias, groups
         self.w = weight.detach().to(self.dtype)
+        # float32 16-row products with the (out, in) weight transposed ran 2-3x slower
+        # than with an (in, out) copy (MKL, dev CPU); bf16 ones do not gain from the copy
+        self.wt = None
+        if groups is None:
+            self.wt = self.w.t().contiguous() if self.dtype == torch.float32 else self.w.t()
         # as in eager: autocast's linear adds the bias in its dtype, BlockLinear's float32
         # bias promotes the output (the block GRU's gates and state stay float32)
         self.b = None if bias is None else bias.detach().to(
@@ -45,7 +50,7 @@ class _Deferred:
     def product(self, x: torch.Tensor) -> torch.Tensor:
         """The layer's map without bias, block-diagonal when grouped."""
         if self.groups is None:
-            return x @ self.w.t()
+            return x @ self.wt
         return block_matmul(x, self.w)
 
     def input_grad(self, g: torch.Tensor) -> torch.Tensor:
