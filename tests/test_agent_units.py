@@ -70,6 +70,12 @@ def test_twohot_head_zero_init_predicts_zero_and_loss():
     sharp = torch.full((1, 255), -1e4)
     sharp[0, 200] = 0.0
     assert torch.allclose(twohot_mean(sharp, bins), target, rtol=1e-4)
+    # the regularised loss is the sum of the two cross-entropies
+    logits = torch.randn(4, 255)
+    a, b = torch.randn(4) * 5, torch.randn(4) * 50
+    both = twohot_loss(logits, a, bins, b, 0.3)
+    ref = twohot_loss(logits, a, bins) + 0.3 * twohot_loss(logits, b, bins)
+    assert torch.allclose(both, ref, atol=1e-5)
 
 
 def test_unimix():

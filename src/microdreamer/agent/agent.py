@@ -294,8 +294,7 @@ class Agent:
             policy = -(w * (logp * adv.detach() + cfg.entropy * ent)).mean()
         logits = critic(feat.detach()[:, :-1], hot_t)
         ret_sg, slow_sg = ret.detach(), slow[:, :-1].detach()
-        value = (w * (twohot_loss(logits, ret_sg, critic.bins)
-                      + cfg.slow_reg * twohot_loss(logits, slow_sg, critic.bins))).mean()
+        value = (w * twohot_loss(logits, ret_sg, critic.bins, slow_sg, cfg.slow_reg)).mean()
         metrics = {"imag_ret": ret_sg.mean(), "ret_scale": scale, "adv": adv.detach().mean(),
                    "actor_ent": ent.detach().mean(), "imag_rew": rew[:, 1:].detach().mean(),
                    "value": slow.mean()}
@@ -318,8 +317,7 @@ class Agent:
             ret = lambda_return(data["reward"], live, boot.view(b, t), cfg.return_lambda, last)
         logits = critic(feat[:, :-1], None if hot is None else hot.rows((b, t), slice(None, -1)))
         w = 1.0 - last[:, :-1]
-        loss = twohot_loss(logits, ret, critic.bins) + cfg.slow_reg * twohot_loss(
-            logits, slow[:, :-1], critic.bins)
+        loss = twohot_loss(logits, ret, critic.bins, slow[:, :-1], cfg.slow_reg)
         return (w * loss).mean()
 
     def _update(self, data: dict[str, Any]) -> dict[str, torch.Tensor]:

@@ -61,9 +61,17 @@ def twohot_mean(logits: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
     return symexp(torch.softmax(logits.float(), -1) @ bins)
 
 
-def twohot_loss(logits: torch.Tensor, target: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy of a two-hot head against raw (un-squashed) ``target``: shape (...)."""
+def twohot_loss(logits: torch.Tensor, target: torch.Tensor, bins: torch.Tensor,
+                reg_target: torch.Tensor | None = None, reg_scale: float = 0.0
+                ) -> torch.Tensor:
+    """Cross-entropy of a two-hot head against raw (un-squashed) ``target``: shape (...).
+
+    With ``reg_target``, plus ``reg_scale`` times the cross-entropy against it (the
+    critic's slow-critic regulariser), from the same log-softmax.
+    """
     enc = twohot_encode(symlog(target.float()), bins)
+    if reg_target is not None:
+        enc = enc + reg_scale * twohot_encode(symlog(reg_target.float()), bins)
     return -(enc * torch.log_softmax(logits.float(), -1)).sum(-1)
 
 
