@@ -394,6 +394,21 @@ def test_strided_conv_shortcuts_equal_autograd(kernel, transposed):
                 torch.testing.assert_close(got, want)
 
 
+def test_image_deconv_bias_gradient_of_a_channels_last_float32_map():
+    torch.manual_seed(0)
+    x = torch.randn(6, 8, 8, 8).contiguous(memory_format=torch.channels_last)
+    x.requires_grad_()
+    w = torch.randn(8, 3, 4, 4, requires_grad=True)
+    b = torch.randn(3, requires_grad=True)
+    out = _StridedConv.apply(x, w, b, True, 1, 0, False, True)
+    g = torch.randn(out.shape).contiguous(memory_format=torch.channels_last)
+    got = torch.autograd.grad(out, [x, w, b], g)
+    want = torch.autograd.grad(torch.nn.functional.conv_transpose2d(x, w, b, 2, 1),
+                               [x, w, b], g)
+    for a, c in zip(got, want, strict=True):
+        torch.testing.assert_close(a, c, rtol=1e-4, atol=1e-4)
+
+
 def test_conv_nets_pick_their_shortcuts_and_match_onednn_in_bf16():
     enc = ConvEncoder(3, 64, 8, (1, 2, 4, 8))
     dec = ConvDecoder(40, 3, 64, 8, (1, 2, 4, 8))

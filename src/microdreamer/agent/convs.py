@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .kernels import StaticCompiled
+from .kernels import StaticCompiled, _column_sum
 from .runtime import autocast_dtype
 
 
@@ -88,8 +88,13 @@ class _StridedConv(torch.autograd.Function):
             gx, gw, _ = torch.ops.aten.convolution_backward(
                 gy, x, w, None, [2, 2], [pad, pad], [1, 1], transposed, [outpad, outpad], 1,
                 mask)
-        # a plain sum: oneDNN's bias gradient of the 3-channel image took 20 of 35 ms (bf16)
-        gb = gy.sum((0, 2, 3)) if has_bias else None
+        # a plain sum: oneDNN's bias gradient of the 3-channel image took 20 of 35 ms (bf16);
+        # in float32 as rows of an NHWC map (1.3 ms against 5.2 for 1024 64x64 images)
+        gb = None
+        if has_bias:
+            rows = gy.permute(0, 2, 3, 1)
+            gb = (_column_sum(rows.reshape(-1, gy.shape[1]))
+                  if gy.dtype == torch.float32 and rows.is_contiguous() else gy.sum((0, 2, 3)))
         if gemm_wgrad:
             k = w.shape[-1]
             if transposed:  # w (Cin, Cout, k, k): input pixels against patches of gy
