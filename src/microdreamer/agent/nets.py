@@ -300,8 +300,8 @@ class ConvEncoder(nn.Module):
     def forward(self, img: torch.Tensor) -> torch.Tensor:
         """img: (N, H, W, C) uint8 or float in [0, 255]."""
         # Scaled in the autocast dtype, which the conv casts to anyway: 2-byte passes
-        # instead of float32 ones (34 -> 15 ms per 1024 images), one compiled pass for
-        # large batches (2 ms).
+        # instead of float32 ones (34 -> 4 ms per 1024 images in bf16), and one compiled
+        # pass for large batches (1 ms).
         dtype = autocast_dtype(img.device.type) or torch.float32
         return self.net(_scaled_pixels_compiled(img, dtype)).flatten(1)
 
