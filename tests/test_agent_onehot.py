@@ -105,8 +105,7 @@ def test_an_update_with_the_gather_equals_the_dense_update(monkeypatch):
     torch.manual_seed(1)
     gathered = agents[0].train(batch)
     assert len(calls) >= 6  # rollout (actor, in_stoch), actor, critic, heads, replay value
-    for module in (nets, world_model):
-        monkeypatch.setattr(module, "onehot_pays", lambda x: False)
+    monkeypatch.setattr(world_model, "onehot_pays", lambda x: False)
     torch.manual_seed(1)
     dense = agents[1].train(batch)
     for key in ("loss/policy", "loss/value", "loss/repval", "imag_ret", "loss/total"):

@@ -15,7 +15,6 @@ from torch import nn
 from .convs import StridedConv2d, StridedConvTranspose2d
 from .kernels import StaticCompiled, rms_norm_silu
 from .onehot import OneHot, onehot_linear
-from .onehot import pays as onehot_pays
 from .runtime import autocast_dtype
 
 
@@ -191,7 +190,7 @@ class Linear(nn.Linear):
     def forward(self, x: torch.Tensor, onehot: OneHot | None = None) -> torch.Tensor:
         if self.deferred is not None:
             return self.deferred(x)
-        if onehot is not None and onehot_pays(x):
+        if onehot is not None:  # made only where the gather pays (WorldModel.onehot)
             return onehot_linear(x, self.weight, self.bias, onehot)
         return super().forward(x)
 
