@@ -59,6 +59,8 @@ def test_onehot_linear_equals_dense_linear_and_its_weight_gradient(bias):
     torch.testing.assert_close(gw, gw_want)
     if bias:
         torch.testing.assert_close(gb[0], gb_want[0])
+    with pytest.raises(ValueError, match="no gradient to its input"):
+        onehot_linear(x.clone().requires_grad_(), w, b, hot)
     with torch.no_grad():  # the traced (no autograd function) form, and a pure one-hot
         torch.testing.assert_close(onehot_linear(x, w, b, hot), want)
         tail = x[..., DETER:]

@@ -75,28 +75,27 @@ class OneHot:
 
 
 class _OneHotLinear(torch.autograd.Function):
-    """y = dense @ w_dense.T + onehot @ w_hot.T; no gradient to the one-hot part."""
+    """y = dense @ w_dense.T + onehot @ w_hot.T; gradients for the weights only."""
 
     @staticmethod
     def forward(ctx, dense: torch.Tensor, w_dense: torch.Tensor, w_hot: torch.Tensor,
                 onehot: OneHot) -> torch.Tensor:
         y = dense @ w_dense.t()
         y += F.embedding_bag(onehot.index, w_hot.t().contiguous(), mode="sum")
-        ctx.save_for_backward(dense, w_dense)
+        ctx.save_for_backward(dense)
         ctx.onehot = onehot
         return y
 
     @staticmethod
     def backward(ctx, g: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
-        dense, w_dense = ctx.saved_tensors
+        (dense,) = ctx.saved_tensors
         g = g.contiguous()
-        gx = g @ w_dense if ctx.needs_input_grad[0] else None
         gw_dense = g.t() @ dense if ctx.needs_input_grad[1] else None
         gw_hot = None
         if ctx.needs_input_grad[2]:
             rows, offsets = ctx.onehot.transposed()
             gw_hot = F.embedding_bag(rows, g, offsets, mode="sum").t()
-        return gx, gw_dense, gw_hot, None
+        return None, gw_dense, gw_hot, None
 
 
 def pays(x: torch.Tensor) -> bool:
@@ -109,8 +108,11 @@ def pays(x: torch.Tensor) -> bool:
 
 def onehot_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
                   onehot: OneHot) -> torch.Tensor:
-    """``F.linear(x, weight, bias)`` for ``x`` (..., F) whose tail is ``onehot``; the tail
-    gets no gradient (:func:`pays` checks that none is needed)."""
+    """``F.linear(x, weight, bias)`` for ``x`` (..., F) whose tail is ``onehot``, with
+    gradients for ``weight`` and ``bias``; ``x`` must not need one (:func:`pays`)."""
+    if x.requires_grad:
+        raise ValueError("onehot_linear passes no gradient to its input; use F.linear for "
+                         "features that need one")
     lead, start = x.shape[:-1], onehot.start
     dense = x[..., :start].reshape(onehot.index.shape[0], start)
     if torch.is_grad_enabled():
