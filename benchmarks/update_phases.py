@@ -59,12 +59,12 @@ def timed_update(agent: Agent, data: dict) -> dict[str, float]:
             data["obs"], data["action"], data["reward"], data["is_first"],
             data["is_terminal"])
         lap("world_model_fwd")
-        ac_losses, _, ret0 = agent._imagine(deters.detach().flatten(0, 1),
+        ac_losses, _, start = agent._imagine(deters.detach().flatten(0, 1),
                                             stochs.detach().flatten(0, 1),
                                             data["is_terminal"].flatten())
         lap("imagination_fwd")
         losses.update(ac_losses)
-        losses["repval"] = agent._replay_value(deters, stochs, data, ret0)
+        losses["repval"] = agent._replay_value(data, start)
         lap("replay_value_fwd")
     total = sum(agent.cfg.loss_scales[k] * v for k, v in losses.items())
     opt = agent.opts["all"]

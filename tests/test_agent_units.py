@@ -346,6 +346,46 @@ def test_imagination_trains_the_actor_from_one_evaluation_per_state():
     assert all(p.grad is None for p in agent.wm.parameters())
 
 
+def test_replay_value_from_the_imagined_start_equals_critics_on_the_replay():
+    # the replay's states are the imagination's start states, so the replay value reuses
+    # the critics evaluated there; check against both critics run on the replay's features
+    torch.manual_seed(1)
+    obs_space, act_space = _spaces(True)
+    agent = Agent(obs_space, act_space, AgentConfig.from_preset("tiny", **SMALL))
+    with torch.no_grad():  # non-zero output layers: every critic layer gets a gradient,
+        agent.critic.net.out.weight.normal_(0.0, 0.1)  # and the slow value is not 0
+        agent.slow_critic["net.out.weight"].normal_(0.0, 0.1)
+    data = agent._prep(_batch(obs_space, act_space))
+    _, deters, stochs, _ = agent.wm.loss(data["obs"], data["action"], data["reward"],
+                                         data["is_first"], data["is_terminal"])
+    deters, stochs = deters.detach(), stochs.detach()
+    b, t = data["reward"].shape
+    _, _, start = agent._imagine(deters.flatten(0, 1), stochs.flatten(0, 1),
+                                 data["is_terminal"].flatten())
+    shared = agent._replay_value(data, start)
+    grads = torch.autograd.grad(shared, list(agent.critic.parameters()), allow_unused=True)
+
+    cfg, critic = agent.cfg, agent.critic
+    feat = agent.wm.feat(deters, stochs)
+    logits = critic(feat[:, :-1])
+    with torch.no_grad():
+        slow = critic.mean(torch.func.functional_call(critic, agent.slow_critic, (feat,)))
+    last = torch.cat([data["is_first"][:, 1:], torch.zeros_like(data["is_first"][:, :1])],
+                     1).float()
+    live = (~data["is_terminal"]).float() * cfg.gamma
+    ret = lambda_return(data["reward"], live, start["ret"].view(b, t), cfg.return_lambda,
+                        last)
+    direct = ((1.0 - last[:, :-1])
+              * twohot_loss(logits, ret, critic.bins, slow[:, :-1], cfg.slow_reg)).mean()
+    want = torch.autograd.grad(direct, list(critic.parameters()), allow_unused=True)
+    torch.testing.assert_close(shared, direct, rtol=1e-5, atol=1e-6)
+    for g, w in zip(grads, want, strict=True):
+        if w is None:
+            assert g is None
+        else:
+            torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-6)
+
+
 @pytest.mark.skipif(not cpu_bf16_supported(), reason="CPU without native bf16")
 def test_bf16_autocast_on_cpu_trains_with_finite_losses():
     obs_space, act_space = _spaces(True)

@@ -233,8 +233,14 @@ class Agent:
         return *self._imagine_step(deter, stoch, act, None if hot is None else hot.tail()), act
 
     def _imagine(self, deter: torch.Tensor, stoch: torch.Tensor, term: torch.Tensor
-                 ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], torch.Tensor]:
-        """Actor and critic losses from imagined rollouts starting at every posterior."""
+                 ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor],
+                            dict[str, torch.Tensor]]:
+        """Actor and critic losses from imagined rollouts starting at every posterior.
+
+        Also returns what the replay value needs at the start states, which are the
+        replay's own states: the imagined return (its bootstrap), the critic's logits (with
+        their graph) and the slow critic's value, so the critics run once on those states.
+        """
         cfg, wm, actor, critic = self.cfg, self.wm, self.actor, self.critic
         backprop = cfg.backprop_dynamics and not self.discrete
         feats = [wm.feat(deter, stoch)]
@@ -298,26 +304,27 @@ class Agent:
         metrics = {"imag_ret": ret_sg.mean(), "ret_scale": scale, "adv": adv.detach().mean(),
                    "actor_ent": ent.detach().mean(), "imag_rew": rew[:, 1:].detach().mean(),
                    "value": slow.mean()}
-        return {"policy": policy, "value": value}, metrics, ret_sg[:, 0]
+        start = {"ret": ret_sg[:, 0], "logits": logits[:, 0], "slow": slow_sg[:, 0]}
+        return {"policy": policy, "value": value}, metrics, start
 
-    def _replay_value(self, deters: torch.Tensor, stochs: torch.Tensor, data: dict[str, Any],
-                      boot: torch.Tensor) -> torch.Tensor:
-        """Critic loss on replayed trajectories, bootstrapped with the imagined returns."""
+    def _replay_value(self, data: dict[str, Any], start: dict[str, torch.Tensor]
+                      ) -> torch.Tensor:
+        """Critic loss on replayed trajectories, bootstrapped with the imagined returns.
+
+        ``start``: the critics at the replay's states, from :meth:`_imagine`."""
         cfg, critic = self.cfg, self.critic
-        feat = self.wm.feat(deters, stochs).detach()
         b, t = data["reward"].shape
-        hot = self.wm.onehot(feat)
         with torch.no_grad():
-            slow = critic.mean(torch.func.functional_call(critic, self.slow_critic, (feat,),
-                                                          {"onehot": hot}))
             first = data["is_first"]
             # obs t is the last of its segment when obs t+1 starts a new episode
             last = torch.cat([first[:, 1:], torch.zeros_like(first[:, :1])], 1).float()
             live = (~data["is_terminal"]).float() * cfg.gamma
-            ret = lambda_return(data["reward"], live, boot.view(b, t), cfg.return_lambda, last)
-        logits = critic(feat[:, :-1], None if hot is None else hot.rows((b, t), slice(None, -1)))
+            ret = lambda_return(data["reward"], live, start["ret"].view(b, t),
+                                cfg.return_lambda, last)
+        logits = start["logits"].view(b, t, -1)[:, :-1]
+        slow = start["slow"].view(b, t)[:, :-1]
         w = 1.0 - last[:, :-1]
-        loss = twohot_loss(logits, ret, critic.bins, slow[:, :-1], cfg.slow_reg)
+        loss = twohot_loss(logits, ret, critic.bins, slow, cfg.slow_reg)
         return (w * loss).mean()
 
     def _update(self, data: dict[str, Any]) -> dict[str, torch.Tensor]:
@@ -326,12 +333,12 @@ class Agent:
             losses, deters, stochs, metrics = self.wm.loss(
                 data["obs"], data["action"], data["reward"], data["is_first"],
                 data["is_terminal"])
-            ac_losses, ac_metrics, ret0 = self._imagine(
+            ac_losses, ac_metrics, start = self._imagine(
                 deters.detach().flatten(0, 1), stochs.detach().flatten(0, 1),
                 data["is_terminal"].flatten())
             losses.update(ac_losses)
             metrics.update(ac_metrics)
-            losses["repval"] = self._replay_value(deters, stochs, data, ret0)
+            losses["repval"] = self._replay_value(data, start)
         total = sum(cfg.loss_scales[k] * v for k, v in losses.items())
         vals = torch.stack([v.detach().float() for v in losses.values()])
         if not bool(torch.isfinite(vals).all()):
