@@ -13,6 +13,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from microdreamer.cli import parse_overrides
+
 try:
     from common import parser, write_result
     from training import plot_success, preset, run, steps_to
@@ -66,12 +68,15 @@ def main() -> None:
     p.add_argument("--resume", type=Path, default=None, metavar="RUN_DIR",
                    help="continue a run folder of this benchmark to --budget env steps; the "
                         "history and wall time include the earlier part")
+    p.add_argument("settings", nargs="*", metavar="KEY=VALUE",
+                   help="config overrides as for `microdreamer train` (agent.amp=bf16)")
     args = p.parse_args()
     if args.resume is not None:
         summary = resume(args.resume, args.budget, args.threads)
         cfg = summary["config"]
     else:
-        cfg = preset(args.config, cells=args.cells, seed=args.seed)
+        cfg = preset(args.config, cells=args.cells, seed=args.seed,
+                     settings=parse_overrides(args.settings))
         if args.threads is not None:
             cfg["threads"] = args.threads
         if args.budget is not None:

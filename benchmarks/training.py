@@ -12,12 +12,13 @@ from microdreamer.train import TrainConfig, train
 
 
 def preset(name: str, cells: int | None = None, max_steps: int | None = None,
-           **overrides: Any) -> dict[str, Any]:
+           settings: dict[str, Any] | None = None, **overrides: Any) -> dict[str, Any]:
     """A training preset (``configs/NAME.yaml`` or a file) with the maze size, the episode
-    limit and TrainConfig fields overridden: the learning benchmarks' common set-up."""
+    limit and TrainConfig fields overridden: the learning benchmarks' common set-up.
+    ``settings``: dotted ``key: value`` overrides as ``microdreamer train`` takes them."""
     from microdreamer.cli import load_config
 
-    cfg = load_config(name, {})
+    cfg = load_config(name, settings or {})
     cfg.update(overrides)
     env_kwargs = cfg.setdefault("env_kwargs", {})
     if cells is not None:

@@ -118,3 +118,20 @@ def test_parallel_ratio_stays_in_bounds(tmp_path, delay):
     ratio = trained / (summary["env_steps"] - cfg.prefill)
     # The actor waits below min_ratio; the learner pauses above the target (<= max_ratio).
     assert cfg.min_ratio * 0.7 <= ratio <= cfg.max_ratio * 1.2, summary
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in
+                                        (Path(__file__).parents[1] / "src/microdreamer/configs")
+                                        .glob("*.yaml")))
+def test_every_shipped_config_builds_its_run_and_agent_config(name):
+    # a typo in a preset (an unknown field or agent setting) fails here, not an hour into
+    # a benchmark; the environment id must be registered too
+    import gymnasium as gym
+
+    import microdreamer  # noqa: F401 - registers the environments
+    from microdreamer.agent import AgentConfig
+    from microdreamer.cli import load_config
+
+    cfg = TrainConfig(**load_config(name, {}))
+    AgentConfig.from_preset(cfg.preset, **cfg.agent)
+    assert cfg.env in gym.registry

@@ -10,7 +10,7 @@ from pathlib import Path
 DEFAULT_ENV = "microdreamer/Maze-v0"
 
 
-def _parse_overrides(items: list[str]) -> dict:
+def parse_overrides(items: list[str]) -> dict:
     """``key=value`` pairs to a dict; values parsed as YAML (numbers, bools, lists)."""
     import yaml
 
@@ -42,7 +42,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from microdreamer.baselines import run_planner
     from microdreamer.runs import write_gif
 
-    env = gym.make(args.env, **_parse_overrides(args.overrides)).unwrapped
+    env = gym.make(args.env, **parse_overrides(args.overrides)).unwrapped
     result = run_planner(env, episodes=args.episodes, seed=args.seed, record=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -113,13 +113,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         if not config.is_file():
             raise SystemExit(f"error: {config} not found: --resume needs a run folder")
         data = (yaml.safe_load(config.read_text()) or {}).get("train", {})
-        data.update(load_config(None, _parse_overrides(args.overrides)))
+        data.update(load_config(None, parse_overrides(args.overrides)))
         cfg = TrainConfig.from_dict(data)
     else:
         if args.env and "=" in args.env:  # no env given: the first word is an override
             args.overrides.insert(0, args.env)
             args.env = None
-        data = load_config(args.config, _parse_overrides(args.overrides), env=args.env)
+        data = load_config(args.config, parse_overrides(args.overrides), env=args.env)
         if "run_dir" not in data:
             from microdreamer.runs import RunDir
 
