@@ -2,9 +2,8 @@
 # maze with the calibrated bench physics, sized for a 2-core CPU (about 10-15 minutes;
 # it stops early once a greedy evaluation reaches 90% success).
 # The world model encodes and decodes the position vectors (agent_xy, target_xy), which
-# fix the state on a fixed layout and cost a quarter of an image model's update. For the
-# lab's image-only agent, set agent.encoder_keys=[image] agent.decoder_keys=[image] and
-# drop the rec scale below.
+# fix the state on a fixed layout and cost a quarter of an image model's update. The lab's
+# image-only agent on the same maze: configs/maze_image.yaml (90% at 16k env steps).
 # Every key is a TrainConfig field; override with key=value.
 env: microdreamer/Maze-v0
 env_kwargs:
