@@ -8,9 +8,13 @@ import sys
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
+import microdreamer  # noqa: F401 - registers the environments
+from microdreamer.agent import AgentConfig
+from microdreamer.cli import load_config
 from microdreamer.parallel import AdaptiveRatio
 from microdreamer.replay import Replay
 from microdreamer.train import TrainConfig, Trainer, train
@@ -126,12 +130,6 @@ def test_parallel_ratio_stays_in_bounds(tmp_path, delay):
 def test_every_shipped_config_builds_its_run_and_agent_config(name):
     # a typo in a preset (an unknown field or agent setting) fails here, not an hour into
     # a benchmark; the environment id must be registered too
-    import gymnasium as gym
-
-    import microdreamer  # noqa: F401 - registers the environments
-    from microdreamer.agent import AgentConfig
-    from microdreamer.cli import load_config
-
     cfg = TrainConfig(**load_config(name, {}))
     AgentConfig.from_preset(cfg.preset, **cfg.agent)
     assert cfg.env in gym.registry

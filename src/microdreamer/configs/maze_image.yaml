@@ -1,9 +1,10 @@
 # The default run's 2x2 maze with the lab's observation: the world model encodes and
 # decodes the 64x64 camera image only (no position vectors), at the reconstruction scale
 # of the reference (1). The other agent settings are the default run's (default.yaml says
-# why). An update costs ~3x the vector model's (a conv encoder and decoder), so this runs
-# for an hour or more on 2 cores in float32; with native bf16 (AVX512-BF16 or AMX) add
-# agent.amp=bf16.
+# why). An update costs ~3x the vector model's (a conv encoder and decoder): with
+# agent.amp=bf16 (CPUs with AVX512-BF16 or AMX) it reached 90% at 16k env steps in 19 min
+# on the 2-core dev machine; a float32 update of this size takes ~1.6x as long
+# (benchmarks/agent_speed.py, tiny preset).
 env: microdreamer/Maze-v0
 env_kwargs:
   layout_kwargs: {cells: 2}
