@@ -60,8 +60,8 @@ def timed_update(agent: Agent, data: dict) -> dict[str, float]:
             data["is_terminal"])
         lap("world_model_fwd")
         ac_losses, _, start = agent._imagine(deters.detach().flatten(0, 1),
-                                            stochs.detach().flatten(0, 1),
-                                            data["is_terminal"].flatten())
+                                             stochs.detach().flatten(0, 1),
+                                             data["is_terminal"].flatten())
         lap("imagination_fwd")
         losses.update(ac_losses)
         losses["repval"] = agent._replay_value(data, start)

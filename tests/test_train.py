@@ -14,7 +14,7 @@ import pytest
 
 import microdreamer  # noqa: F401 - registers the environments
 from microdreamer.agent import AgentConfig
-from microdreamer.cli import load_config
+from microdreamer.cli import CONFIGS, load_config
 from microdreamer.parallel import AdaptiveRatio
 from microdreamer.replay import Replay
 from microdreamer.train import TrainConfig, Trainer, train
@@ -124,9 +124,7 @@ def test_parallel_ratio_stays_in_bounds(tmp_path, delay):
     assert cfg.min_ratio * 0.7 <= ratio <= cfg.max_ratio * 1.2, summary
 
 
-@pytest.mark.parametrize("name", sorted(p.stem for p in
-                                        (Path(__file__).parents[1] / "src/microdreamer/configs")
-                                        .glob("*.yaml")))
+@pytest.mark.parametrize("name", sorted(p.stem for p in CONFIGS.glob("*.yaml")))
 def test_every_shipped_config_builds_its_run_and_agent_config(name):
     # a typo in a preset (an unknown field or agent setting) fails here, not an hour into
     # a benchmark; the environment id must be registered too

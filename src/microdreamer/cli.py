@@ -238,7 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="env id, e.g. Maze-v0 (default: the config's, microdreamer/Maze-v0)")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
     p.add_argument("--config", default="default",
-                   help="YAML preset name (default, quick, bench) or file")
+                   help="YAML preset name (microdreamer/configs: "
+                        f"{', '.join(sorted(c.stem for c in CONFIGS.glob('*.yaml')))}) or a path")
     p.add_argument("--name", default=None, help="run name (default: env + time)")
     p.add_argument("--runs", default="runs", help="parent folder of run folders")
     p.add_argument("--resume", default=None, metavar="RUN",
