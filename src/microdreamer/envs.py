@@ -28,12 +28,11 @@ import numpy as np
 from gymnasium import spaces
 
 from . import layouts as layouts_mod
+from .actions import ActionMap
 from .layouts import Layout, LayoutError
 from .physics import FlowField, PhysicsConfig, Randomization, SwarmPhysics
 from .render import ProcessedView
 from .rewards import RewardConfig, flow_reward, navigation_reward
-
-ACTION_TYPES = ("discrete", "levels", "continuous")
 
 
 def _build(cls, value, what: str):
@@ -110,17 +109,16 @@ class MicroRobotEnv(gym.Env):
             self.randomization = Randomization()
         else:
             self.randomization = _build(Randomization, randomize, "randomize")
-        if action_type not in ACTION_TYPES:
-            raise ValueError(f"action_type '{action_type}' unknown; choose one of {ACTION_TYPES}")
         if target_mode not in ("layout", "around"):
             raise ValueError(f"target_mode '{target_mode}' unknown; use 'layout' or 'around'")
         if start_mode not in ("layout", "random"):
             raise ValueError(f"start_mode '{start_mode}' unknown; use 'layout' or 'random'")
         if frame_skip < 1 or max_steps < 1:
             raise ValueError(f"frame_skip ({frame_skip}) and max_steps ({max_steps}) must be >= 1")
-        lo, hi = self.physics_cfg.vpp_range
-        if not 0 < drive_vpp <= hi:
-            raise ValueError(f"drive_vpp={drive_vpp} outside (0, {hi}] Vpp (physics.vpp_range)")
+        pc = self.physics_cfg
+        self.actions = ActionMap(action_type, pc.n_pzt, drive_vpp, drive_freq_hz, pc.vpp_range,
+                                 pc.freq_range_hz, amplitude_levels, frequency_levels,
+                                 pc.exclusive)
         self.layout = self._make_layout(layout, layout_kwargs or {})
         self.radius_px = self.physics_cfg.radius_um / self.layout.um_per_px
         self.layout.validate(self.radius_px)
@@ -139,17 +137,12 @@ class MicroRobotEnv(gym.Env):
         h, w = self.layout.shape
         self._size = np.array([w, h], dtype=np.float64)
         self._diag = math.hypot(w, h)
-        n = self.physics_cfg.n_pzt
         self.observation_space = spaces.Dict({
             "image": spaces.Box(0, 255, (obs_size, obs_size, 3), np.uint8),
             "agent_xy": spaces.Box(0.0, 1.0, (2,), np.float32),
             "target_xy": spaces.Box(0.0, 1.0, (2,), np.float32),
         })
-        self._drives = self._drive_table(amplitude_levels, frequency_levels)
-        if action_type == "continuous":
-            self.action_space = spaces.Box(-1.0, 1.0, (2 * n,), np.float32)
-        else:
-            self.action_space = spaces.Discrete(len(self._drives))
+        self.action_space = self.actions.space
         self._image = np.zeros((obs_size, obs_size, 3), np.uint8)
         self.state = None
         self.target = np.zeros(2)
@@ -170,51 +163,9 @@ class MicroRobotEnv(gym.Env):
         raise LayoutError(f"layout must be a Layout, a generator name "
                           f"({sorted(layouts_mod.GENERATORS)}) or a mask path, got {layout!r}")
 
-    def _drive_table(self, amplitude_levels: int, frequency_levels: int) -> np.ndarray:
-        """Discrete actions as (n_actions, n_pzt, 2) drives of (frequency, Vpp)."""
-        n = self.physics_cfg.n_pzt
-        off = np.zeros((1, n, 2))
-        off[..., 0] = self.drive_freq_hz
-        if self.action_type == "levels":
-            lo, hi = self.physics_cfg.vpp_range
-            amps = np.linspace(lo, hi, amplitude_levels)
-            freqs = np.linspace(*self.physics_cfg.freq_range_hz, frequency_levels)
-            table = [off[0]]
-            for i in range(n):
-                for a in amps:
-                    for f in freqs:
-                        d = off[0].copy()
-                        d[i] = (f, a)
-                        table.append(d)
-            return np.stack(table)
-        table = np.repeat(off, n + 1, axis=0)
-        for i in range(n):
-            table[i + 1, i, 1] = self.drive_vpp
-        return table
-
     def action_to_drive(self, action: Any) -> np.ndarray:
         """The (n_pzt, 2) drive of (frequency Hz, Vpp) that an action commands."""
-        if self.action_type != "continuous":
-            a = int(np.asarray(action).reshape(()))
-            if not 0 <= a < len(self._drives):
-                raise ValueError(f"action {a} outside Discrete({len(self._drives)})")
-            return self._drives[a]
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        n = self.physics_cfg.n_pzt
-        if a.shape != (2 * n,) or not np.isfinite(a).all():
-            raise ValueError(f"continuous action must be {2 * n} finite values in [-1, 1] "
-                             f"(frequency, amplitude per PZT), got {a}")
-        a = np.clip(a, -1, 1).reshape(n, 2)
-        f_lo, f_hi = self.physics_cfg.freq_range_hz
-        drive = np.empty((n, 2))
-        drive[:, 0] = f_lo + (a[:, 0] + 1) / 2 * (f_hi - f_lo)
-        drive[:, 1] = (a[:, 1] + 1) / 2 * self.physics_cfg.vpp_range[1]
-        if self.physics_cfg.exclusive:
-            keep = int(np.argmax(drive[:, 1]))
-            amp = drive[keep, 1]
-            drive[:, 1] = 0.0
-            drive[keep, 1] = amp
-        return drive
+        return self.actions.to_drive(action)
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
