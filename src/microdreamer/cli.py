@@ -273,6 +273,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("segment", help="segment a chip photo into a layout (segment --help)")
     sub.add_parser("track", help="track the microrobot in a video (track --help)")
 
+    from microdreamer.bench.cli import add_parser as add_bench_parser
+
+    add_bench_parser(sub)
+
     p = sub.add_parser("plan", help="run the geodesic planner baseline (privileged state)")
     p.add_argument("env", nargs="?", default=DEFAULT_ENV)
     p.add_argument("overrides", nargs="*", help="env keyword overrides key=value")

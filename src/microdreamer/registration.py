@@ -22,3 +22,7 @@ def register_envs() -> None:
             gym.register(env_id, entry_point="microdreamer.envs:MicroRobotEnv", kwargs=defaults)
     if "microdreamer/FromMask-v0" not in gym.registry:
         gym.register("microdreamer/FromMask-v0", entry_point="microdreamer.envs:make_from_mask")
+    if "microdreamer/Bench-v0" not in gym.registry:
+        # The real bench (or its digital twin with twin=True): config= a bench YAML.
+        gym.register("microdreamer/Bench-v0", entry_point="microdreamer.bench.env:make_bench_env",
+                     nondeterministic=True)

@@ -1,0 +1,251 @@
+"""Opening a bench (or its twin) from a :class:`BenchConfig`, and sharing it in a process.
+
+:class:`Bench` owns the opened camera, generators, PZT driver and the safety guard, in
+that order of opening and the reverse order of closing; outputs are off before the first
+command and after the last. ``Bench.open(cfg, twin=True)`` puts the digital twin behind
+the same driver classes: the generators get a :class:`TwinGeneratorResource`, the relay
+board a :class:`TwinSerial`, the camera is a :class:`TwinCamera`; the bytes that cross
+are the real ones.
+
+A training run makes more than one env (a probe for the spaces, the collector's, the
+evaluation's); on a bench they must share the one set of instruments. :func:`acquire`
+hands out one :class:`Bench` per config and process, reference-counted.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from microdreamer import layouts as layouts_mod
+from microdreamer.layouts import Layout
+
+from .camera import Camera, open_camera
+from .config import BenchConfig
+from .generator import FunctionGenerator
+from .safety import SafetyGuard
+from .switch import ChannelSwitch, PZTDriver, RelayBoard, RelaySwitch
+
+log = logging.getLogger(__name__)
+
+
+class BenchError(RuntimeError):
+    """The bench cannot go on (camera, instrument, switch or tracking); outputs are off."""
+
+
+def build_layout(spec: str, kwargs: dict[str, Any]) -> Layout:
+    """A layout from a generator name or a file (``segment`` is handled by the env)."""
+    if spec in layouts_mod.GENERATORS:
+        try:
+            return layouts_mod.GENERATORS[spec](**kwargs)
+        except TypeError as err:
+            raise BenchError(f"env.layout_kwargs for '{spec}': {err}") from None
+    return layouts_mod.from_mask(spec, **kwargs)
+
+
+def twin_physics(spec: Any) -> Any:
+    """The twin's :class:`PhysicsConfig` from ``bench``, ``lab_sim``, a dict or a YAML file."""
+    from microdreamer.physics import PhysicsConfig
+
+    if spec in (None, "bench"):
+        return PhysicsConfig()
+    if spec == "lab_sim":
+        return PhysicsConfig.lab_sim()
+    if isinstance(spec, str):
+        from pathlib import Path
+
+        import yaml
+
+        p = Path(spec)
+        if not p.is_file():
+            raise BenchError(f"twin.physics: '{spec}' is neither bench, lab_sim nor a file")
+        spec = yaml.safe_load(p.read_text()) or {}
+        spec = spec.get("physics", spec)
+    if isinstance(spec, dict):
+        try:
+            return PhysicsConfig().with_updates(**{k: tuple(map(tuple, v)) if k == "gain_um_s"
+                                                   else tuple(v) if isinstance(v, list) else v
+                                                   for k, v in spec.items()})
+        except (TypeError, ValueError) as err:
+            raise BenchError(f"twin.physics: {err}") from None
+    raise BenchError(f"twin.physics must be bench, lab_sim, a mapping or a file, got {spec!r}")
+
+
+@dataclass
+class Bench:
+    """The opened instruments of one bench (or of its twin)."""
+
+    config: BenchConfig
+    camera: Camera
+    generators: list[FunctionGenerator]
+    driver: PZTDriver
+    guard: SafetyGuard
+    world: Any = None                          # the TwinWorld with --twin
+    layout: Layout | None = None               # the env's layout, once built
+    owner: Any = None                          # the env whose episode runs now
+    lock: threading.RLock = field(default_factory=threading.RLock)
+    trips: list[str] = field(default_factory=list)
+
+    @property
+    def twin(self) -> bool:
+        return self.world is not None
+
+    @classmethod
+    def open(cls, cfg: BenchConfig, twin: bool = False,
+             on_trip: Callable[[str], None] | None = None) -> Bench:
+        """Open camera, generators, switch; every output off; the guard installed."""
+        world = _make_world(cfg) if twin else None
+        opened: list[Any] = []
+        try:
+            camera = _open_camera(cfg, world)
+            opened.append(camera)
+            gens = _open_generators(cfg, world)
+            opened.extend(gens)
+            driver = _open_driver(cfg, gens, world)
+            opened.insert(len(opened) - len(gens), driver)
+            for g in gens:
+                g.idn()
+                g.setup()
+            driver.off()
+        except BaseException:
+            for thing in reversed(opened):
+                try:
+                    thing.close()
+                except Exception:  # noqa: BLE001 - closing on the error path
+                    log.exception("bench: closing %s after a failed open", thing)
+            raise
+        bench = cls(cfg, camera, gens, driver, SafetyGuard(lambda: None), world)
+        bench.guard = SafetyGuard(bench.all_off, cfg.safety.watchdog_s,
+                                  on_trip=on_trip or bench._record_trip).install()
+        return bench
+
+    def _record_trip(self, reason: str) -> None:
+        self.trips.append(reason)
+        (log.info if reason == "closed" else log.warning)("bench safety: outputs off (%s)",
+                                                          reason)
+
+    def all_off(self) -> None:
+        """Every output off: the driver first, then each generator (belt and braces)."""
+        errors: list[BaseException] = []
+        for off in [self.driver.off] + [g.off for g in self.generators]:
+            try:
+                off()
+            except Exception as err:  # noqa: BLE001 - try everything, raise the first
+                errors.append(err)
+        if errors:
+            raise errors[0]
+
+    def close(self) -> None:
+        """Outputs off, then close the switch (it owns and closes the generators), camera."""
+        self.guard.uninstall()
+        for thing in [self.driver, self.camera]:
+            try:
+                thing.close()
+            except Exception:  # noqa: BLE001 - close everything
+                log.exception("bench: closing %s", thing)
+
+
+def _make_world(cfg: BenchConfig):
+    from .twin import TwinWorld
+
+    tw, env = cfg.twin, cfg.env
+    spec = tw.layout or env.layout
+    if spec == "segment":
+        raise BenchError(f"{cfg.source}: twin.layout is needed when env.layout is 'segment' "
+                         "(the twin must know the chip it simulates), e.g. twin: {layout: maze}")
+    layout = build_layout(spec, tw.layout_kwargs if tw.layout else env.layout_kwargs)
+    physics = twin_physics(tw.physics)
+    layout.validate(physics.radius_um / layout.um_per_px)
+    cmap = {int(k): tuple(v) for k, v in cfg.switch.channel_map.items()}
+    return TwinWorld(layout, physics, n_pzt=cfg.limits.n_pzt, switch_kind=cfg.switch.kind,
+                     relay_channel=cfg.switch.generator_channel, channel_map=cmap,
+                     fps=cfg.camera.fps or 33.0, start=tw.start, seed=tw.seed)
+
+
+def _open_camera(cfg: BenchConfig, world) -> Camera:
+    c = cfg.camera
+    if world is not None:
+        from microdreamer.microscope import MicroscopeStyle
+
+        from .twin import TwinCamera
+
+        return TwinCamera(world, cfg.twin.px_per_mask_px, fps=c.fps or 33.0,
+                          realtime=cfg.twin.realtime, timeout_s=c.timeout_s,
+                          style=MicroscopeStyle(**cfg.twin.style), seed=cfg.twin.seed)
+    roi = tuple(c.roi) if c.roi else None
+    return open_camera(c.source, kind=c.kind, roi=roi, fps=c.fps, timeout_s=c.timeout_s,
+                       **c.options)
+
+
+def _open_generators(cfg: BenchConfig, world) -> list[FunctionGenerator]:
+    gens = []
+    try:
+        for i, g in enumerate(cfg.generators):
+            name = f"generators[{i}] {g.resource or '(twin)'}"
+            if world is not None:
+                from .twin import TwinGeneratorResource
+
+                res = TwinGeneratorResource(world, g.family, index=i)
+                gen = FunctionGenerator(res, g.family, cfg.limits, channels=tuple(g.channels),
+                                        check_errors=g.check_errors, name=name)
+            else:
+                gen = FunctionGenerator.open(g.resource, g.family, cfg.limits,
+                                             channels=tuple(g.channels),
+                                             visa_library=g.visa_library,
+                                             timeout_ms=g.timeout_ms, dry_run=cfg.dry_run,
+                                             check_errors=g.check_errors, name=name)
+            gens.append(gen)
+    except BaseException:
+        for gen in gens:
+            gen.close()
+        raise
+    return gens
+
+
+def _open_driver(cfg: BenchConfig, gens: list[FunctionGenerator], world) -> PZTDriver:
+    sw = cfg.switch
+    if sw.kind == "channels":
+        cmap = {int(p): (gens[gi], ch) for p, (gi, ch) in sw.channel_map.items()}
+        return ChannelSwitch(cmap, cfg.limits)
+    if world is not None:
+        from .twin import TwinSerial
+
+        board = RelayBoard(TwinSerial(world, cfg.limits.n_pzt), n_relays=cfg.limits.n_pzt,
+                           timeout_s=sw.timeout_s, port="twin://relay")
+    elif cfg.dry_run:
+        board = RelayBoard.open("loop://", baudrate=sw.baudrate, timeout_s=sw.timeout_s)
+    else:
+        board = RelayBoard.open(sw.port, baudrate=sw.baudrate, timeout_s=sw.timeout_s,
+                                boot_s=sw.boot_s)
+    return RelaySwitch(gens[0], board, channel=sw.generator_channel)
+
+
+# ---------------------------------------------------------------------- sharing
+_SESSIONS: dict[tuple, list] = {}
+_SESSIONS_LOCK = threading.Lock()
+
+
+def acquire(cfg: BenchConfig, twin: bool) -> Bench:
+    """The process's :class:`Bench` for this config (opened at first use)."""
+    key = (cfg.source, twin, repr(cfg.to_dict()))
+    with _SESSIONS_LOCK:
+        entry = _SESSIONS.get(key)
+        if entry is None:
+            entry = _SESSIONS[key] = [Bench.open(cfg, twin=twin), 0]
+        entry[1] += 1
+        return entry[0]
+
+
+def release(bench: Bench) -> None:
+    """Drop one reference; the last one closes the bench (outputs off)."""
+    with _SESSIONS_LOCK:
+        for key, entry in list(_SESSIONS.items()):
+            if entry[0] is bench:
+                entry[1] -= 1
+                if entry[1] <= 0:
+                    del _SESSIONS[key]
+                    bench.close()
+                return
