@@ -137,8 +137,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_run(run: str):
-    """Trainer-free loading of a run's agent (best checkpoint, else latest) and config."""
+def _load_run(run: str, spaces: tuple | None = None):
+    """Trainer-free loading of a run's agent (best checkpoint, else latest) and config.
+
+    ``spaces`` (observation, action) skips making the run's own env to learn them (a run
+    trained on the real bench would open the bench).
+    """
     import yaml
 
     from microdreamer.agent import Agent, AgentConfig
@@ -154,13 +158,15 @@ def _load_run(run: str):
     path = manager.best() or manager.latest()
     if path is None:
         raise SystemExit(f"error: {rd.checkpoints_dir} holds no checkpoint yet")
-    env = make_env(cfg)
-    agent = Agent(env.observation_space, env.action_space, AgentConfig(**data["agent"]))
+    env = make_env(cfg) if spaces is None else None
+    obs_space, act_space = spaces or (env.observation_space, env.action_space)
+    agent = Agent(obs_space, act_space, AgentConfig(**data["agent"]))
     try:
         agent.load_state_dict(load_checkpoint(path, required=["agent"])["agent"])
     except (ValueError, RuntimeError, KeyError) as err:
         raise CheckpointError(f"{path}: does not fit the run's agent ({err})") from None
-    env.close()
+    if env is not None:
+        env.close()
     return cfg, agent, path
 
 

@@ -15,11 +15,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
@@ -48,55 +45,13 @@ def _overrides(items: list[str]) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- check
-def check(cfg, twin: bool, frames: int = 30) -> dict[str, Any]:
-    """Open the bench, query everything, read frames, switch off; a report per part."""
-    from .session import Bench
-
-    report: dict[str, Any] = {"config": cfg.source, "twin": twin, "ok": False}
-    t0 = time.monotonic()
-    bench = Bench.open(cfg, twin=twin)
-    try:
-        report["open_s"] = round(time.monotonic() - t0, 3)
-        gens = []
-        for i, g in enumerate(bench.generators):
-            entry = {"name": g.name, "idn": g.idn(), "channels": {}}
-            g.check_errors()
-            for ch in cfg.generators[i].channels:
-                entry["channels"][ch] = g.readback(ch)
-            gens.append(entry)
-        report["generators"] = gens
-        board = getattr(bench.driver, "board", None)
-        if board is not None:
-            report["switch"] = {"kind": "relay", "id": board.identify(),
-                                "selected": board.selected}
-        else:
-            report["switch"] = {"kind": "channels", "map": {str(k): list(v) for k, v in
-                                                            cfg.switch.channel_map.items()}}
-        t1 = time.monotonic()
-        frame, _ = bench.camera.read()
-        first = time.monotonic() - t1
-        for _ in range(frames - 1):
-            bench.camera.read()
-        dt = time.monotonic() - t1
-        report["camera"] = {"frame_size": list(frame.shape[:2][::-1]),
-                            "channels": 1 if frame.ndim == 2 else int(frame.shape[2]),
-                            "first_frame_s": round(first, 3),
-                            "fps_measured": round(frames / max(dt, 1e-9), 1)}
-        bench.all_off()
-        off = all(not g.readback(ch)["output"] for i, g in enumerate(bench.generators)
-                  for ch in cfg.generators[i].channels)
-        report["outputs_off"] = off
-        report["ok"] = bool(off)
-    finally:
-        bench.close()
-    return report
-
-
 def cmd_check(args: argparse.Namespace) -> int:
     """``bench check``: print the report; exit 1 when something does not answer."""
+    from .session import check_bench
+
     cfg = _load(args)
     try:
-        report = check(cfg, args.twin)
+        report = check_bench(cfg, args.twin)
     except Exception as err:  # noqa: BLE001 - the message is the report
         print(f"bench check FAILED ({type(err).__name__}): {err}", file=sys.stderr)
         print("outputs were switched off on the way out", file=sys.stderr)
@@ -115,69 +70,36 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------- run
-def run_policy(env, agent, episodes: int, seed: int = 0,
-               log: Any = print) -> dict[str, Any]:
-    """Greedy episodes of ``agent`` on ``env``; success, steps, collisions, latency."""
-    results = []
-    for ep in range(episodes):
-        obs, info = env.reset(seed=seed + ep)
-        state, first, done = None, np.array([True]), False
-        ret, steps, col = 0.0, 0, 0
-        while not done:
-            action, state = agent.policy({k: v[None] for k, v in obs.items()}, state, first,
-                                         greedy=True)
-            obs, r, term, trunc, info = env.step(action[0])
-            first = np.array([False])
-            ret, steps, col = ret + float(r), steps + 1, col + int(info.get("collided", 0))
-            done = term or trunc
-        results.append({"success": bool(info["is_success"]), "return": ret, "steps": steps,
-                        "collisions": col, "lost": bool(info.get("lost", False))})
-        log(f"episode {ep + 1}/{episodes}: {'reached' if info['is_success'] else 'missed'} "
-            f"in {steps} steps, return {ret:.2f}, {col} collisions")
-    lat = np.asarray(getattr(env.unwrapped, "latencies_ms", []) or [np.nan])
-    return {"episodes": episodes,
-            "success_rate": float(np.mean([r["success"] for r in results])),
-            "mean_steps": float(np.mean([r["steps"] for r in results])),
-            "mean_return": float(np.mean([r["return"] for r in results])),
-            "mean_collisions": float(np.mean([r["collisions"] for r in results])),
-            "lost_episodes": int(sum(r["lost"] for r in results)),
-            "latency_ms_p50": float(np.nanpercentile(lat, 50)),
-            "latency_ms_p95": float(np.nanpercentile(lat, 95)),
-            "per_episode": results}
-
-
-def check_spaces(env, agent_obs_space, agent_act_space, where: str) -> None:
-    """The bench env must offer the spaces the policy was trained on."""
-    if env.action_space != agent_act_space:
-        raise SystemExit(f"error: {where}: the bench's action space {env.action_space} differs "
-                         f"from the policy's {agent_act_space}: set env.action_type (and "
-                         "amplitude/frequency levels) in the bench YAML as in training")
-    for key, space in agent_obs_space.spaces.items():
-        if key not in env.observation_space.spaces or \
-                env.observation_space[key].shape != space.shape:
-            raise SystemExit(f"error: {where}: the policy sees '{key}' {space.shape}, the bench "
-                             f"gives {env.observation_space.spaces.get(key)}: set env.obs_size")
-
-
 def cmd_run(args: argparse.Namespace) -> int:
     """``bench run``: a trained policy on the bench; videos and a summary in RUN/bench/."""
+    import yaml
+
     from microdreamer.cli import _load_run
 
-    from .env import BenchEnv
-    from .session import BenchError
+    from .env import BenchEnv, check_policy_spaces, run_policy
+    from .session import BENCH_ERRORS
 
     cfg = _load(args)
-    _, agent, ckpt = _load_run(args.run)
+    run_cfg = Path(args.run) / "config.yaml"
+    if not run_cfg.is_file():
+        raise SystemExit(f"error: {run_cfg} not found: is {args.run} a run folder?")
+    trained_on_bench = (yaml.safe_load(run_cfg.read_text()) or {}).get(
+        "train", {}).get("env") == "microdreamer/Bench-v0"
     out = Path(args.run) / ("bench-twin" if args.twin else "bench")
-    env = BenchEnv(cfg, twin=args.twin, video_dir=str(out / "videos"))
+    env = None
     try:
-        check_spaces(env, agent.obs_space, agent.act_space, cfg.source)
+        env = BenchEnv(cfg, twin=args.twin, video_dir=str(out / "videos"))
+        # A run trained on the bench learns its spaces from this env, not by opening its own.
+        spaces = (env.observation_space, env.action_space) if trained_on_bench else None
+        _, agent, ckpt = _load_run(args.run, spaces=spaces)
+        check_policy_spaces(env, agent.obs_space, agent.act_space, cfg.source)
         summary = run_policy(env, agent, args.episodes, seed=args.seed)
-    except BenchError as err:
+    except BENCH_ERRORS as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     finally:
-        env.close()
+        if env is not None:
+            env.close()
     summary.update(checkpoint=str(ckpt), config=cfg.source, twin=args.twin)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import time
 from pathlib import Path
 from typing import Any
@@ -184,11 +185,12 @@ class BenchEnv(gym.Env):
     def _frame(self) -> Observation:
         bench = self._require()
         try:
-            frame, t = bench.camera.read()
+            frame, _ = bench.camera.read()
         except Exception as err:
             raise self._fail("camera", err) from err
+        # When the frame reached us (a replayed camera's own timestamps are media time).
+        self._t_frame = time.monotonic()
         obs = self.pipeline.process(frame)
-        self._t_frame = t
         self._write_video(frame, obs)
         return obs
 
@@ -457,7 +459,12 @@ class BenchEnv(gym.Env):
             return
         self.video_dir.mkdir(parents=True, exist_ok=True)
         w, h = self._require().camera.frame_size
-        path = self.video_dir / f"episode_{self.episode:05d}{'_twin' if self.twin else ''}.mp4"
+        # Numbered after the folder's last video: the evaluation's env, a resumed run and
+        # the collector's share the folder and must not overwrite each other.
+        taken = [int(m.group(1)) for p in self.video_dir.glob("episode_*.mp4")
+                 if (m := re.match(r"episode_(\d+)", p.name))]
+        index = max(taken, default=0) + 1
+        path = self.video_dir / f"episode_{index:05d}{'_twin' if self.twin else ''}.mp4"
         writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"),
                                  float(self.cfg.camera.fps or 33.0), (int(w), int(h)))
         self._writer = writer if writer.isOpened() else None
@@ -506,3 +513,47 @@ def make_bench_env(config: BenchConfig | str | dict | None = None, twin: bool = 
                          "gymnasium.make('microdreamer/Bench-v0', config='bench.yaml', "
                          "twin=True); start from src/microdreamer/bench/configs/example.yaml")
     return BenchEnv(config, twin=twin, video_dir=video_dir, overrides=overrides, **kwargs)
+
+
+def run_policy(env, agent, episodes: int, seed: int = 0,
+               log: Any = print) -> dict[str, Any]:
+    """Greedy episodes of ``agent`` on ``env``; success, steps, collisions, latency."""
+    results = []
+    for ep in range(episodes):
+        obs, info = env.reset(seed=seed + ep)
+        state, first, done = None, np.array([True]), False
+        ret, steps, col = 0.0, 0, 0
+        while not done:
+            action, state = agent.policy({k: v[None] for k, v in obs.items()}, state, first,
+                                         greedy=True)
+            obs, r, term, trunc, info = env.step(action[0])
+            first = np.array([False])
+            ret, steps, col = ret + float(r), steps + 1, col + int(info.get("collided", 0))
+            done = term or trunc
+        results.append({"success": bool(info["is_success"]), "return": ret, "steps": steps,
+                        "collisions": col, "lost": bool(info.get("lost", False))})
+        log(f"episode {ep + 1}/{episodes}: {'reached' if info['is_success'] else 'missed'} "
+            f"in {steps} steps, return {ret:.2f}, {col} collisions")
+    lat = np.asarray(getattr(env.unwrapped, "latencies_ms", []) or [np.nan])
+    return {"episodes": episodes,
+            "success_rate": float(np.mean([r["success"] for r in results])),
+            "mean_steps": float(np.mean([r["steps"] for r in results])),
+            "mean_return": float(np.mean([r["return"] for r in results])),
+            "mean_collisions": float(np.mean([r["collisions"] for r in results])),
+            "lost_episodes": int(sum(r["lost"] for r in results)),
+            "latency_ms_p50": float(np.nanpercentile(lat, 50)),
+            "latency_ms_p95": float(np.nanpercentile(lat, 95)),
+            "per_episode": results}
+
+
+def check_policy_spaces(env, agent_obs_space, agent_act_space, where: str) -> None:
+    """The bench env must offer the spaces the policy was trained on."""
+    if env.action_space != agent_act_space:
+        raise BenchError(f"{where}: the bench's action space {env.action_space} differs "
+                         f"from the policy's {agent_act_space}: set env.action_type (and "
+                         "amplitude/frequency levels) in the bench YAML as in training")
+    for key, space in agent_obs_space.spaces.items():
+        if key not in env.observation_space.spaces or \
+                env.observation_space[key].shape != space.shape:
+            raise BenchError(f"{where}: the policy sees '{key}' {space.shape}, the bench "
+                             f"gives {env.observation_space.spaces.get(key)}: set env.obs_size")

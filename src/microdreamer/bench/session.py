@@ -16,18 +16,26 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 from microdreamer import layouts as layouts_mod
-from microdreamer.layouts import Layout
+from microdreamer.layouts import Layout, LayoutError
 
-from .camera import Camera, open_camera
-from .config import BenchConfig
-from .generator import FunctionGenerator
-from .safety import SafetyGuard
-from .switch import ChannelSwitch, PZTDriver, RelayBoard, RelaySwitch
+from .camera import Camera, CameraError, open_camera
+from .config import BenchConfig, BenchConfigError
+from .generator import FunctionGenerator, InstrumentError
+from .safety import LimitError, SafetyGuard
+from .switch import (
+    ChannelSwitch,
+    DryRunSerial,
+    PZTDriver,
+    RelayBoard,
+    RelaySwitch,
+    SwitchError,
+)
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +80,11 @@ def twin_physics(spec: Any) -> Any:
         except (TypeError, ValueError) as err:
             raise BenchError(f"twin.physics: {err}") from None
     raise BenchError(f"twin.physics must be bench, lab_sim, a mapping or a file, got {spec!r}")
+
+
+# What a bench command reports as a one-line error (each message names the fix).
+BENCH_ERRORS = (BenchError, BenchConfigError, CameraError, InstrumentError, SwitchError,
+                LimitError, LayoutError)
 
 
 @dataclass
@@ -184,7 +197,7 @@ def _open_generators(cfg: BenchConfig, world) -> list[FunctionGenerator]:
     gens = []
     try:
         for i, g in enumerate(cfg.generators):
-            name = f"generators[{i}] {g.resource or '(twin)'}"
+            name = f"generators[{i}] {g.resource or ('(twin)' if world else '(dry run)')}"
             if world is not None:
                 from .twin import TwinGeneratorResource
 
@@ -216,11 +229,54 @@ def _open_driver(cfg: BenchConfig, gens: list[FunctionGenerator], world) -> PZTD
         board = RelayBoard(TwinSerial(world, cfg.limits.n_pzt), n_relays=cfg.limits.n_pzt,
                            timeout_s=sw.timeout_s, port="twin://relay")
     elif cfg.dry_run:
-        board = RelayBoard.open("loop://", baudrate=sw.baudrate, timeout_s=sw.timeout_s)
+        board = RelayBoard(DryRunSerial(cfg.limits.n_pzt), n_relays=cfg.limits.n_pzt,
+                           port="dry-run")
     else:
         board = RelayBoard.open(sw.port, baudrate=sw.baudrate, timeout_s=sw.timeout_s,
                                 boot_s=sw.boot_s)
     return RelaySwitch(gens[0], board, channel=sw.generator_channel)
+
+
+def check_bench(cfg: BenchConfig, twin: bool = False, frames: int = 30) -> dict[str, Any]:
+    """Open the bench, query everything, read frames, switch off; a report per part."""
+    report: dict[str, Any] = {"config": cfg.source, "twin": twin, "ok": False}
+    t0 = time.monotonic()
+    bench = Bench.open(cfg, twin=twin)
+    try:
+        report["open_s"] = round(time.monotonic() - t0, 3)
+        gens = []
+        for i, g in enumerate(bench.generators):
+            entry = {"name": g.name, "idn": g.idn(), "channels": {}}
+            g.check_errors()
+            for ch in cfg.generators[i].channels:
+                entry["channels"][ch] = g.readback(ch)
+            gens.append(entry)
+        report["generators"] = gens
+        board = getattr(bench.driver, "board", None)
+        if board is not None:
+            report["switch"] = {"kind": "relay", "id": board.identify(),
+                                "selected": board.selected}
+        else:
+            report["switch"] = {"kind": "channels", "map": {str(k): list(v) for k, v in
+                                                            cfg.switch.channel_map.items()}}
+        t1 = time.monotonic()
+        frame, _ = bench.camera.read()
+        first = time.monotonic() - t1
+        for _ in range(frames - 1):
+            bench.camera.read()
+        dt = time.monotonic() - t1
+        report["camera"] = {"frame_size": list(frame.shape[:2][::-1]),
+                            "channels": 1 if frame.ndim == 2 else int(frame.shape[2]),
+                            "first_frame_s": round(first, 3),
+                            "fps_measured": round(frames / max(dt, 1e-9), 1)}
+        bench.all_off()
+        off = all(not g.readback(ch)["output"] for i, g in enumerate(bench.generators)
+                  for ch in cfg.generators[i].channels)
+        report["outputs_off"] = off
+        report["ok"] = bool(off)
+    finally:
+        bench.close()
+    return report
 
 
 # ---------------------------------------------------------------------- sharing

@@ -178,6 +178,43 @@ def _raise_failures(where: str, failures: list[tuple[str, BaseException]]) -> No
 
 
 # ---------------------------------------------------------------------- relay board
+class DryRunSerial:
+    """A stand-in relay board for the dry-run mode: logs every line the host sends
+    (``serial> P3``) at INFO and acknowledges as the sketch does (``P<n>`` echoed), so the
+    whole bench path runs and shows its bytes without a board."""
+
+    def __init__(self, n_relays: int = 8) -> None:
+        self.n_relays = int(n_relays)
+        self.is_open = True
+        self.written: list[bytes] = []
+        self._replies: list[bytes] = []
+        self._relay = 0
+
+    def write(self, data: bytes) -> int:
+        self.written.append(bytes(data))
+        for line in bytes(data).splitlines():
+            text = line.decode("ascii", "replace").strip()
+            log.info("serial> %s", text)
+            if text == "?":
+                self._replies.append(f"P{self._relay}\n".encode())
+            elif text == "I":
+                self._replies.append(f"{BOARD_ID} {PROTOCOL_VERSION} {self.n_relays}\n".encode())
+            else:
+                if text[:1] == "P" and text[1:].isdigit():
+                    self._relay = int(text[1:])
+                self._replies.append(line + b"\n")
+        return len(data)
+
+    def readline(self) -> bytes:
+        return self._replies.pop(0) if self._replies else b""
+
+    def reset_input_buffer(self) -> None:
+        self._replies.clear()
+
+    def close(self) -> None:
+        self.is_open = False
+
+
 class RelayBoard:
     """The Arduino relay board (``pzt_switch.ino``) on a serial port.
 
