@@ -244,3 +244,44 @@ def test_sigint_mid_training_leaves_outputs_off_and_replay_intact(tmp_path):
     replay = Replay(tmp_path / "run" / "replay", batch_length=8)
     assert len(replay) > 10
     assert list((tmp_path / "run" / "videos").glob("episode_*.mp4"))
+
+
+def test_twin_time_is_real_or_accelerated():
+    import time
+
+    from microdreamer.bench.twin import TwinCamera, TwinWorld
+    from microdreamer.layouts import maze
+
+    world = TwinWorld(maze(cells=2), fps=50.0)
+    fast = TwinCamera(world, px_per_mask_px=1.0, fps=50.0, realtime=False)
+    t0 = time.monotonic()
+    for _ in range(10):
+        fast.read()
+    accelerated = time.monotonic() - t0
+    paced = TwinCamera(world, px_per_mask_px=1.0, fps=50.0, realtime=True)
+    t0 = time.monotonic()
+    for _ in range(11):
+        paced.read()
+    real = time.monotonic() - t0
+    assert real >= 10 / 50.0 * 0.95          # ten frame periods after the first frame
+    assert accelerated < real
+    assert world.frame == 21                  # one physics frame per read
+
+
+def test_planner_reset_drives_the_robot_back_to_a_start():
+    env = make(**{"env.reset": "planner", "env.reset_steps": 120, "env.start_radius_um": 15.0})
+    try:
+        layout = env.layout
+        r = env.nominal_radius_px
+        ys, xs = np.nonzero(layout.clearance > 1.5 * r)
+        pts = np.stack([xs, ys], 1).astype(float)
+        d = np.min(np.hypot(*(pts[:, None] - layout.starts[None]).transpose(2, 0, 1)), axis=1)
+        far = pts[np.argmax(d)]
+        assert d.max() * layout.um_per_px > 2 * env.cfg.env.start_radius_um
+        env.bench.world.place(far)
+        env.reset(seed=13)
+        _, dist_um = env._near_start(env._xy)
+        assert dist_um <= env.cfg.env.start_radius_um + 5.0, dist_um
+        assert not driven(env), "PZTs off after the reset routine"
+    finally:
+        env.close()

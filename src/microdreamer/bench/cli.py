@@ -137,6 +137,10 @@ def train_config(config_path: Path, twin: bool, overrides: dict[str, Any], name:
     if "run_dir" not in data:
         data["run_dir"] = str(Path(runs) / (name or RunDir.new_name(
             "bench-twin" if twin else "bench")))
+    if data.get("num_envs", 1) != 1:
+        raise SystemExit(f"error: num_envs={data['num_envs']}: a bench is one chip and one "
+                         "robot; bench train runs one env (the parallel mode overlaps acting "
+                         "and learning instead)")
     data["env"] = "microdreamer/Bench-v0"
     data["env_kwargs"] = {"config": str(config_path.resolve()), "twin": twin,
                           "video_dir": str(Path(data["run_dir"]) / "videos"),
