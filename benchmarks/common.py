@@ -43,7 +43,7 @@ def machine() -> dict:
     except OSError:
         pass
     info = {"cpu": cpu, "cores": os.cpu_count(), "python": sys.version.split()[0],
-            "platform": platform.platform()}
+            "platform": platform.platform(), "isa": isa()}
     try:
         import torch
 
@@ -52,6 +52,18 @@ def machine() -> dict:
     except ImportError:
         info["gpu"] = None
     return info
+
+
+def isa() -> list[str]:
+    """The vector extensions that decide CPU speed here (AMX / AVX512-BF16 run bf16 natively;
+    a CPU with AVX-512 only ran the default run 4-5x slower per update)."""
+    try:
+        flags = next((line.split(":", 1)[1].split() for line in
+                      Path("/proc/cpuinfo").read_text().splitlines()
+                      if line.startswith("flags")), [])
+    except OSError:
+        return []
+    return [f for f in ("amx_tile", "avx512_bf16", "avx512f", "avx2") if f in flags]
 
 
 def versions() -> dict:
