@@ -144,7 +144,8 @@ TEKTRONIX_AFG3000 = CommandSet(
     query_frequency="SOURce{ch}:FREQuency:FIXed?",
     query_amplitude="SOURce{ch}:VOLTage:LEVel:IMMediate:AMPLitude?",
     query_output="OUTPut{ch}:STATe?",
-    no_error=r'^\s*0\s*,\s*"No error"\s*$',
+    # Either sign: a no-error reply misread as an error would stop the bench at every command.
+    no_error=r'^\s*\+?0\s*,\s*"No error"\s*$',
     no_error_reply='0,"No error"',
     example_idn="TEKTRONIX,AFG3102,C000000,SCPI:99.0 FV:3.1.1",
 )
@@ -186,7 +187,7 @@ KEYSIGHT_33500 = CommandSet(
     query_frequency="SOURce{ch}:FREQuency?",
     query_amplitude="SOURce{ch}:VOLTage?",
     query_output="OUTPut{ch}?",
-    no_error=r'^\s*\+0\s*,\s*"No error"\s*$',
+    no_error=r'^\s*\+?0\s*,\s*"No error"\s*$',
     no_error_reply='+0,"No error"',
     example_idn="Keysight Technologies,33522B,MY00000000,5.02-1.19-2.00-58-00",
 )
