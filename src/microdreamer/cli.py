@@ -278,7 +278,6 @@ def build_parser() -> argparse.ArgumentParser:
     # Listed for --help; main() hands their arguments to microdreamer.vision.cli.
     sub.add_parser("segment", help="segment a chip photo into a layout (segment --help)")
     sub.add_parser("track", help="track the microrobot in a video (track --help)")
-    sub.add_parser("calibrate", help="fit the simulator to bench sweep logs (calibrate --help)")
 
     from microdreamer.bench.cli import add_parser as add_bench_parser
 
@@ -302,10 +301,6 @@ def main(argv: list[str] | None = None) -> int:
         from microdreamer.vision.cli import segment_main, track_main
 
         return int((segment_main if argv[0] == "segment" else track_main)(argv[1:]) or 0)
-    if argv and argv[0] == "calibrate":
-        from microdreamer.calibration import calibrate_main
-
-        return int(calibrate_main(argv[1:]) or 0)
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
     # key=value overrides may also follow options (train Maze-v0 --name x steps=10).

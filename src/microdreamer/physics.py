@@ -155,28 +155,12 @@ class PhysicsConfig:
 
 @dataclass
 class Randomization:
-    """Domain randomisation, sampled per episode.
+    """Domain randomisation ranges (relative spreads; 0 disables each).
 
-    Per-session factors (``microdreamer.calibration.SessionFactors``), each a range
-    ``(low, high)`` drawn log-uniformly, ``(1, 1)`` disables it; they act as in
-    :meth:`apply_factors`:
-
-    * ``drive``: overall drive efficiency (every PZT's push and the bias);
-    * ``resonance_scale``: scale of ``bubble_radius_um`` (where the bubbles resonate);
-    * ``noise_scale``: scale of ``noise_um``;
-    * ``pzt``: each PZT's efficiency, drawn independently per PZT;
-    * ``burst``: scale of ``burst_shape`` (not fitted per session by default).
-
-    Further relative spreads (0 disables each; uniform in ``1 +- spread``): ``gain`` (per
-    PZT gain scale), ``gain_rotation_deg``, ``bias_um_s`` (absolute, um/s), ``resonance``
-    (bubble radius), ``noise``, ``flow`` and ``radius`` (initial swarm radius).
+    Sampled per episode: per-PZT gain scale and rotation, bias, resonance (bubble radius),
+    noise scale, flow speed and initial swarm radius.
     """
 
-    drive: tuple = (1.0, 1.0)
-    resonance_scale: tuple = (1.0, 1.0)
-    noise_scale: tuple = (1.0, 1.0)
-    pzt: tuple = (1.0, 1.0)
-    burst: tuple = (1.0, 1.0)
     gain: float = 0.0
     gain_rotation_deg: float = 0.0
     bias_um_s: float = 0.0
@@ -185,58 +169,16 @@ class Randomization:
     flow: float = 0.0
     radius: float = 0.0
 
-    _RANGES = ("drive", "resonance_scale", "noise_scale", "pzt", "burst")
-
-    def __post_init__(self) -> None:
-        for name in self._RANGES:
-            lo, hi = (float(v) for v in getattr(self, name))
-            if not 0 < lo <= hi:
-                raise ValueError(f"randomize.{name} must be a range (low, high) with "
-                                 f"0 < low <= high, got {getattr(self, name)}")
-            setattr(self, name, (lo, hi))
-
     @classmethod
     def default(cls) -> Randomization:
-        """Ranges that contain every fitted bench session with a margin (see the class doc)."""
-        return cls(drive=(0.4, 1.5), pzt=(0.6, 1.6), noise_scale=(0.6, 1.7), burst=(0.6, 1.7),
-                   gain_rotation_deg=10.0, resonance=0.1, flow=0.3, radius=0.2)
-
-    @staticmethod
-    def apply_factors(cfg: PhysicsConfig, drive: float = 1.0, pzt=None, noise: float = 1.0,
-                      burst: float = 1.0, resonance: float = 1.0) -> PhysicsConfig:
-        """``cfg`` with per-session factors: the one definition of how they act.
-
-        PZT *i*'s open-channel velocity at the reference drive, ``g_i + b``, becomes
-        ``drive * pzt_i * (g_i + b)`` and the bias ``drive * b`` (so the gains become
-        ``drive * (pzt_i (g_i + b) - b)``); ``noise_um`` is multiplied by ``noise``,
-        ``burst_shape`` by ``burst`` and ``bubble_radius_um`` by ``resonance``. Factors
-        compose by multiplication.
-        """
-        gain = np.asarray(cfg.gain_um_s, dtype=np.float64)
-        bias = np.asarray(cfg.bias_um_s, dtype=np.float64)
-        e = np.ones(len(gain)) if pzt is None else np.asarray(pzt, dtype=np.float64)
-        if e.shape != (len(gain),):
-            raise ValueError(f"pzt factors: expected {len(gain)} values, got {e.shape}")
-        new_gain = drive * (e[:, None] * (gain + bias) - bias)
-        return replace(cfg, gain_um_s=tuple(map(tuple, new_gain)), bias_um_s=tuple(drive * bias),
-                       noise_um=cfg.noise_um * noise, burst_shape=cfg.burst_shape * burst,
-                       bubble_radius_um=cfg.bubble_radius_um * resonance)
+        """Spreads sized to the variation between the lab's two bench runs."""
+        return cls(gain=0.25, gain_rotation_deg=15.0, bias_um_s=8.0, resonance=0.1,
+                   noise=0.3, flow=0.3, radius=0.2)
 
     def sample(self, cfg: PhysicsConfig, rng: np.random.Generator) -> PhysicsConfig:
         """A randomised copy of ``cfg``."""
-        ranges = self._RANGES
-        if not (any(getattr(self, n)[0] != getattr(self, n)[1] for n in ranges)
-                or any(getattr(self, f.name) for f in fields(self) if f.name not in ranges)):
+        if not any(getattr(self, f.name) for f in fields(self)):
             return cfg
-
-        def draw(name: str, size: int | None = None):
-            lo, hi = getattr(self, name)
-            return np.exp(rng.uniform(np.log(lo), np.log(hi), size=size))
-
-        n = len(cfg.gain_um_s)
-        cfg = self.apply_factors(cfg, drive=float(draw("drive")), pzt=draw("pzt", n),
-                                 noise=float(draw("noise_scale")), burst=float(draw("burst")),
-                                 resonance=float(draw("resonance_scale")))
         gain = np.asarray(cfg.gain_um_s, dtype=np.float64)
         scale = 1 + self.gain * rng.uniform(-1, 1, size=(len(gain), 1))
         angle = np.radians(self.gain_rotation_deg) * rng.uniform(-1, 1, size=len(gain))
