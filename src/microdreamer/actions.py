@@ -73,10 +73,31 @@ class ActionMap:
             table[i + 1, i, 1] = self.drive_vpp
         return table
 
+    def action_index(self, action: Any) -> int:
+        """The index of a discrete action; ValueError for anything that is not an integer.
+
+        Accepted: Python ints, numpy integer scalars and integer arrays holding one value
+        (0-d or shape (1,)). Refused, naming the action and the space: floats (3.7, and
+        3.0 too, as ``gymnasium.spaces.Discrete.contains`` does), bools (True is not an
+        action index), strings, None and arrays of several values.
+        """
+        n = len(self.table)
+        arr = None if isinstance(action, str | bytes) else np.asarray(action)
+        if arr is None or arr.size != 1 or arr.dtype.kind not in "iu":
+            if arr is None or arr.dtype.kind not in "biuf":
+                kind = f"a {type(action).__name__}"
+            elif arr.size != 1:
+                kind = f"{arr.size} values"
+            else:
+                kind = "a bool" if arr.dtype.kind == "b" else "a float"
+            raise ValueError(f"action {action!r} is {kind}, not an integer action of "
+                             f"Discrete({n}): give one int in 0..{n - 1}")
+        return int(arr.reshape(()))
+
     def to_drive(self, action: Any) -> np.ndarray:
         """The (n_pzt, 2) drive of (frequency Hz, Vpp) that an action commands."""
         if self.action_type != "continuous":
-            a = int(np.asarray(action).reshape(()))
+            a = self.action_index(action)
             if not 0 <= a < len(self.table):
                 raise ValueError(f"action {a} outside Discrete({len(self.table)})")
             return self.table[a]

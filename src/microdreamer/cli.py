@@ -1,4 +1,10 @@
-"""Command line: ``microdreamer COMMAND ...`` (see ``microdreamer --help``)."""
+"""Command line: ``microdreamer COMMAND ...`` (see ``microdreamer --help``).
+
+Exit status: 0 done; 2 bad input (a usage error, a config value, env, preset or file
+that cannot work, a missing run folder, an unreadable checkpoint): one ``error: ...``
+line on stderr, nothing created or changed; 1 a command that ran and failed (``track``
+when the robot was never found, the ``bench`` commands' errors). A traceback means a bug.
+"""
 
 from __future__ import annotations
 
@@ -10,16 +16,29 @@ from pathlib import Path
 DEFAULT_ENV = "microdreamer/Maze-v0"
 
 
+class CLIError(Exception):
+    """Bad input to a command: ``main`` prints ``error: <message>`` and returns 2.
+
+    Raised before anything is created or changed (see the README's "Reliability").
+    """
+
+
 def parse_overrides(items: list[str]) -> dict:
     """``key=value`` pairs to a dict; values parsed as YAML (numbers, bools, lists)."""
     import yaml
 
     out = {}
     for item in items:
-        if "=" not in item:
-            raise SystemExit(f"error: override '{item}' is not key=value (e.g. max_steps=200)")
-        key, value = item.split("=", 1)
-        out[key] = yaml.safe_load(value)
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or any(not part for part in key.split(".")):
+            raise CLIError(f"override '{item}' is not key=value (e.g. max_steps=200, "
+                           "env_kwargs.max_steps=200)")
+        try:
+            out[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError as err:
+            problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+            raise CLIError(f"override {item}: the value is not valid YAML ({problem}); quote "
+                           "text with brackets, colons or a leading * & !") from None
     return out
 
 
@@ -40,9 +59,21 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
     import microdreamer  # noqa: F401
     from microdreamer.baselines import run_planner
+    from microdreamer.envs import MicroRobotEnv
     from microdreamer.runs import write_gif
+    from microdreamer.train import ConfigError, TrainConfig, describe_env_failure, resolve_env_id
 
-    env = gym.make(args.env, **parse_overrides(args.overrides)).unwrapped
+    args.env = resolve_env_id(args.env)
+    kwargs = apply_overrides({}, parse_overrides(args.overrides))
+    try:
+        env = gym.make(args.env, **kwargs).unwrapped
+    except Exception as err:  # the env's own message, in one line
+        raise ConfigError(describe_env_failure(TrainConfig(env=args.env, env_kwargs=kwargs), err)
+                          ) from None
+    if not isinstance(env, MicroRobotEnv):
+        env.close()
+        raise CLIError(f"plan needs a simulated microdreamer env (its layout and physics); "
+                       f"{args.env} is not one")
     result = run_planner(env, episodes=args.episodes, seed=args.seed, record=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -58,32 +89,93 @@ def cmd_plan(args: argparse.Namespace) -> int:
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
-def load_config(name_or_path: str | None, overrides: dict, env: str | None = None) -> dict:
-    """A YAML preset (a name in ``configs/`` or a file) merged with ``key=value`` overrides.
-
-    Dotted keys (``env_kwargs.max_steps=200``) set nested values.
-    """
+def read_config_file(name_or_path: str) -> dict:
+    """The mapping in a YAML preset (a name in ``configs/``) or file; CLIError names the file."""
     import yaml
 
-    data: dict = {}
-    if name_or_path:
-        path = Path(name_or_path)
-        if not path.is_file():
-            path = CONFIGS / f"{name_or_path}.yaml"
-        if not path.is_file():
-            known = sorted(p.stem for p in CONFIGS.glob("*.yaml"))
-            raise SystemExit(f"error: config '{name_or_path}' is neither a file nor a preset "
-                             f"({', '.join(known)})")
-        data = yaml.safe_load(path.read_text()) or {}
-    if env:
-        data["env"] = env if "/" in env else f"microdreamer/{env}"
+    path = Path(name_or_path)
+    if not path.is_file():
+        path = CONFIGS / f"{name_or_path}.yaml"
+    if not path.is_file():
+        known = sorted(p.stem for p in CONFIGS.glob("*.yaml"))
+        raise CLIError(f"config '{name_or_path}' is neither a file nor a preset "
+                       f"({', '.join(known)})")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+        raise CLIError(f"{path}: YAML syntax error{where}: {problem}") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise CLIError(f"{path}: cannot be read ({err})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise CLIError(f"{path}: a config holds TrainConfig keys (env: ..., total_steps: ...), "
+                       f"not a {type(data).__name__}")
+    return data
+
+
+def _same_env(a: str, b: str) -> bool:
+    from microdreamer.train import ConfigError, resolve_env_id
+
+    try:
+        return resolve_env_id(a) == resolve_env_id(b)
+    except ConfigError:
+        return a == b
+
+
+def apply_overrides(data: dict, overrides: dict) -> dict:
+    """Set ``overrides`` in ``data`` (in place); dotted keys (``env_kwargs.max_steps``) set
+    nested values and keep the mapping's other keys."""
     for key, value in overrides.items():
         node = data
         *parents, leaf = key.split(".")
-        for part in parents:
-            node = node.setdefault(part, {})
+        for i, part in enumerate(parents):
+            child = node.setdefault(part, {})
+            if child is None:
+                child = node[part] = {}
+            if not isinstance(child, dict):
+                where = ".".join(parents[: i + 1])
+                raise CLIError(f"override {key}: {where} is {child!r}, not a mapping; set "
+                               f"{where}=... instead")
+            node = child
         node[leaf] = value
     return data
+
+
+def load_config(name_or_path: str | None, overrides: dict, env: str | None = None,
+                notes: list[str] | None = None) -> dict:
+    """A YAML preset (a name in ``configs/`` or a file) merged with ``key=value`` overrides.
+
+    Dotted keys (``env_kwargs.max_steps=200``) set nested values. ``env`` (or an ``env=``
+    override) names the environment: any registered Gymnasium id, or a ``microdreamer/``
+    one without its namespace (``Maze-v0``). A preset's ``env_kwargs`` belong to the
+    preset's own env: when another env is named they are dropped (a note is added to
+    ``notes``), so that env runs with its own defaults plus the ``env_kwargs.*``
+    overrides given here.
+    """
+    from microdreamer.train import resolve_env_id
+
+    data = read_config_file(name_or_path) if name_or_path else {}
+    overrides = dict(overrides)
+    if "env" in overrides:
+        named = overrides.pop("env")
+        if env is not None and not _same_env(str(env), str(named)):
+            raise CLIError(f"two envs given: {env} and env={named}; name one")
+        env = named if env is None else env
+    if env is not None:
+        new = resolve_env_id(env)
+        old = data.get("env")
+        if old is not None and not _same_env(str(old), new):
+            dropped = data.pop("env_kwargs", None)
+            if dropped and notes is not None:
+                notes.append(f"note: {new} is not the preset's env ({old}): the preset's "
+                             f"env_kwargs {dropped} are not used; {new} runs with its own "
+                             "defaults (set env_kwargs.KEY=VALUE to change one)")
+        data["env"] = new
+    return apply_overrides(data, overrides)
 
 
 def _progress(trainer, record: dict, rate: float) -> None:
@@ -99,38 +191,107 @@ def _progress(trainer, record: dict, rate: float) -> None:
           f"ETA {eta / 60:6.1f} min", flush=True)
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    """Train an agent (new run, or --resume RUN); write the run folder."""
-    import yaml
-
-    from microdreamer.train import TrainConfig, train
-
+def _run_config(args: argparse.Namespace) -> tuple[dict, list[str]]:
+    """The TrainConfig mapping of ``train`` (new or resumed run) and notes to print."""
+    notes: list[str] = []
     if args.resume:
+        run = Path(args.resume)
+        if args.env is not None and "=" not in args.env:
+            raise CLIError(f"--resume {run} continues that run's env: drop '{args.env}' (or "
+                           "start a new run without --resume)")
+        if args.config is not None:
+            raise CLIError(f"--resume {run} continues that run's config: drop --config "
+                           f"{args.config} (give changed keys as key=value)")
         if args.env:
             args.overrides.insert(0, args.env)
-        run = Path(args.resume)
         config = run / "config.yaml"
+        if not run.is_dir():
+            raise CLIError(f"--resume {run}: no such run folder")
         if not config.is_file():
-            raise SystemExit(f"error: {config} not found: --resume needs a run folder")
-        data = (yaml.safe_load(config.read_text()) or {}).get("train", {})
-        data.update(load_config(None, parse_overrides(args.overrides)))
-        cfg = TrainConfig.from_dict(data)
-    else:
-        if args.env and "=" in args.env:  # no env given: the first word is an override
-            args.overrides.insert(0, args.env)
-            args.env = None
-        data = load_config(args.config, parse_overrides(args.overrides), env=args.env)
-        if "run_dir" not in data:
-            from microdreamer.runs import RunDir
+            raise CLIError(f"{config} not found: --resume needs a run folder")
+        data = read_config_file(str(config)).get("train")
+        if not isinstance(data, dict):
+            raise CLIError(f"{config} has no 'train' section: not written by microdreamer "
+                           "train?")
+        apply_overrides(data, parse_overrides(args.overrides))
+        data["run_dir"] = str(run)  # the folder given, wherever the run was started
+        return data, notes
+    if args.env and "=" in args.env:  # no env given: the first word is an override
+        args.overrides.insert(0, args.env)
+        args.env = None
+    data = load_config(args.config or "default", parse_overrides(args.overrides),
+                       env=args.env, notes=notes)
+    if "run_dir" not in data:
+        from microdreamer.runs import RunDir
 
-            name = args.name or RunDir.new_name(data.get("env", "run").split("/")[-1].lower())
-            data["run_dir"] = str(Path(args.runs) / name)
-        try:
-            cfg = TrainConfig.from_dict(data)
-        except (TypeError, ValueError) as err:
-            raise SystemExit(f"error: {err}") from None
+        if args.name is not None and args.name.strip() in ("", ".", ".."):
+            raise CLIError(f"--name {args.name!r} is not a run name: e.g. --name race")
+        name = args.name or RunDir.new_name(str(data.get("env", "run")).split("/")[-1].lower())
+        data["run_dir"] = str(Path(args.runs) / name)
+    return data, notes
+
+
+def _discard_failed_start(run: Path) -> None:
+    """Remove the run folder of a start that failed before it recorded anything.
+
+    Only a folder this command created is passed here; it goes only if it holds no env
+    step (replay chunks or logs), checkpoint, GIF or metric: the config, the empty
+    subfolders and the replay's lock file.
+    """
+    import shutil
+
+    if not run.is_dir():
+        return
+    for p in run.rglob("*"):
+        if not p.is_file() or p.name in ("config.yaml", ".lock"):
+            continue
+        if p.parent == run / "tb" or (p.name == "metrics.jsonl" and p.stat().st_size == 0):
+            continue
+        return  # something was recorded: keep everything
+    shutil.rmtree(run, ignore_errors=True)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train an agent (new run, or --resume RUN); write the run folder.
+
+    The whole resolved config is checked (values, env, agent preset, files) before the
+    run folder is made; ``--dry-run`` stops there and prints it.
+    """
+    import yaml
+
+    from microdreamer.train import TrainConfig, check_config, train
+
+    data, notes = _run_config(args)
+    cfg = TrainConfig.from_dict(data)
+    run = Path(cfg.run_dir)
+    if not args.resume:
+        if run.exists() and not run.is_dir():
+            raise CLIError(f"run folder {run} is a file: pick another --name")
+        if (run / "config.yaml").exists():
+            raise CLIError(f"run folder {run} already holds a run: continue it with "
+                           f"`microdreamer train --resume {run}`, or pick another --name")
+    check_config(cfg, resume=bool(args.resume))
+    for note in notes:
+        print(note)
+    if cfg.prefill >= cfg.total_steps and not args.resume:
+        print(f"note: prefill={cfg.prefill} >= total_steps={cfg.total_steps}: the run only "
+              "collects random steps, no update runs")
+    if args.dry_run:
+        import dataclasses
+
+        print(yaml.safe_dump({"train": dataclasses.asdict(cfg)}, sort_keys=False), end="")
+        print(f"config OK: `microdreamer train` would write {run} (nothing was created)")
+        return 0
+    created = not run.exists()
     print(f"run folder: {cfg.run_dir}")
-    summary = train(cfg, resume=bool(args.resume), progress=_progress)
+    try:
+        summary = train(cfg, resume=bool(args.resume), progress=_progress)
+    except FileExistsError as err:
+        raise CLIError(str(err)) from None
+    except BaseException:
+        if created and not args.resume:
+            _discard_failed_start(run)
+        raise
     summary.pop("history", None)
     (Path(cfg.run_dir) / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
@@ -141,32 +302,47 @@ def _load_run(run: str, spaces: tuple | None = None):
     """Trainer-free loading of a run's agent (best checkpoint, else latest) and config.
 
     ``spaces`` (observation, action) skips making the run's own env to learn them (a run
-    trained on the real bench would open the bench).
+    trained on the real bench would open the bench). Creates nothing: a path that is not
+    a run folder, a bad config or an unreadable checkpoint is a CLIError.
     """
-    import yaml
-
     from microdreamer.agent import Agent, AgentConfig
-    from microdreamer.runs import CheckpointError, RunDir, load_checkpoint
-    from microdreamer.train import TrainConfig, make_env
+    from microdreamer.runs import CheckpointManager, load_checkpoint
+    from microdreamer.train import ConfigError, TrainConfig, make_env
 
-    rd = RunDir(run)
-    if not rd.config_path.is_file():
-        raise SystemExit(f"error: {rd.config_path} not found: is {run} a run folder?")
-    data = yaml.safe_load(rd.config_path.read_text())
-    cfg = TrainConfig.from_dict(data["train"])
-    manager = rd.checkpoints()
-    path = manager.best() or manager.latest()
+    folder = Path(run)
+    config = folder / "config.yaml"
+    if not folder.is_dir():
+        raise CLIError(f"run folder {run} does not exist (`microdreamer train --name NAME` "
+                       "writes runs/NAME)")
+    if not config.is_file():
+        raise CLIError(f"{config} not found: is {run} a run folder?")
+    data = read_config_file(str(config))
+    if not isinstance(data.get("train"), dict) or not isinstance(data.get("agent"), dict):
+        raise CLIError(f"{config} lacks its 'train' and 'agent' sections: not written by "
+                       "microdreamer train?")
+    try:
+        cfg = TrainConfig.from_dict(data["train"])
+        agent_cfg = AgentConfig(**data["agent"])
+    except (ConfigError, TypeError, ValueError) as err:
+        raise CLIError(f"{config}: {err}") from None
+    ckpt_dir = folder / "checkpoints"
+    manager = CheckpointManager(ckpt_dir) if ckpt_dir.is_dir() else None
+    path = manager and (manager.best() or manager.latest())
     if path is None:
-        raise SystemExit(f"error: {rd.checkpoints_dir} holds no checkpoint yet")
+        raise CLIError(f"{ckpt_dir} holds no checkpoint yet")
+    state = load_checkpoint(path, required=["agent"])  # CheckpointError: one clear line
     env = make_env(cfg) if spaces is None else None
     obs_space, act_space = spaces or (env.observation_space, env.action_space)
-    agent = Agent(obs_space, act_space, AgentConfig(**data["agent"]))
+    agent = Agent(obs_space, act_space, agent_cfg)
     try:
-        agent.load_state_dict(load_checkpoint(path, required=["agent"])["agent"])
+        agent.load_state_dict(state["agent"])
     except (ValueError, RuntimeError, KeyError) as err:
-        raise CheckpointError(f"{path}: does not fit the run's agent ({err})") from None
-    if env is not None:
-        env.close()
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CLIError(f"{path}: does not fit the run's agent ({first}); was the run's "
+                       "config.yaml changed?") from None
+    finally:
+        if env is not None:
+            env.close()
     return cfg, agent, path
 
 
@@ -204,6 +380,7 @@ def cmd_play(args: argparse.Namespace) -> int:
     from microdreamer.train import evaluate
 
     cfg, agent, _ = _load_run(args.run)
+    Path(args.gif).parent.mkdir(parents=True, exist_ok=True)
     result = evaluate(agent, cfg, 1, seed=args.seed, gif_path=Path(args.gif))
     print(f"success {result['eval/success_rate']:.0f}, return {result['eval/return']:.2f}; "
           f"wrote {args.gif}")
@@ -219,13 +396,33 @@ examples:
   microdreamer train Racetrack-v0 total_steps=100000 train_ratio=128
   microdreamer train Maze-v0 --config quick            # a few-minute smoke run
   microdreamer train FromMask-v0 env_kwargs.path=chip.png
+  microdreamer train Vascular-v0 --dry-run             # check the config, create nothing
   microdreamer train --resume runs/maze-20261213-101500   # continue after a crash
 
+ENV is any registered Gymnasium id (the agent needs Dict observations, as the
+microdreamer/* envs return); microdreamer's may omit "microdreamer/". The preset's
+env_kwargs belong to the preset's env (the default: a 2x2 Maze-v0): another env runs
+with its own defaults plus your env_kwargs.KEY=VALUE overrides.
+
 Keys are TrainConfig fields (see microdreamer/train.py): env, env_kwargs, preset
-(tiny|small|medium|large|lab), agent (AgentConfig overrides), num_envs, total_steps,
-train_ratio (replayed steps per env step), prefill, eval_every, mode (sync|parallel),
-min_ratio, max_ratio, target_success, device, seed_replay, init_checkpoint, ...
+(size1m|tiny|small|medium|large|lab), agent (AgentConfig overrides), num_envs,
+total_steps, train_ratio (replayed steps per env step), prefill, eval_every, mode
+(sync|parallel), min_ratio, max_ratio, target_success, device, seed_replay,
+init_checkpoint, ...
+
+The whole config is checked before the run folder is made: a bad value, env, preset or
+file is one "error: ..." line, exit status 2, and nothing is created.
 """
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got '{text}'") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {value}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -243,18 +440,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("env", nargs="?", default=None,
                    help="env id, e.g. Maze-v0 (default: the config's, microdreamer/Maze-v0)")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
-    p.add_argument("--config", default="default",
+    p.add_argument("--config", default=None,
                    help="YAML preset name (microdreamer/configs: "
-                        f"{', '.join(sorted(c.stem for c in CONFIGS.glob('*.yaml')))}) or a path")
+                        f"{', '.join(sorted(c.stem for c in CONFIGS.glob('*.yaml')))}) or a "
+                        "path (default: default)")
     p.add_argument("--name", default=None, help="run name (default: env + time)")
     p.add_argument("--runs", default="runs", help="parent folder of run folders")
     p.add_argument("--resume", default=None, metavar="RUN",
                    help="continue RUN from its last checkpoint and persisted replay")
+    p.add_argument("--dry-run", action="store_true",
+                   help="check the resolved config (and build the env), print it, create "
+                        "nothing")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("eval", help="evaluate a trained run greedily")
     p.add_argument("run")
-    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--episodes", type=_positive_int, default=20)
     p.add_argument("--seed", type=int, default=123)
     p.set_defaults(func=cmd_eval)
 
@@ -308,7 +509,15 @@ def main(argv: list[str] | None = None) -> int:
         if not hasattr(args, "overrides") or any("=" not in e for e in extra):
             parser.error(f"unrecognized arguments: {' '.join(extra)}")
         args.overrides.extend(extra)
-    return int(args.func(args) or 0)
+    from microdreamer.runs import CheckpointError
+    from microdreamer.train import ConfigError
+
+    try:
+        return int(args.func(args) or 0)
+    except (CLIError, ConfigError, CheckpointError) as err:
+        # Bad input: one line, no traceback, exit status 2 (as argparse's usage errors).
+        print(f"error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

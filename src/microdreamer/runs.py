@@ -308,6 +308,33 @@ def save_checkpoint(path: str | Path, state: Mapping[str, Any]) -> Path:
     return path
 
 
+def _unreadable_message(path: Path, err: Exception) -> str:
+    """Why ``torch.load(weights_only=True)`` refused ``path``, in one sentence of our own."""
+    import pickle
+    import zipfile
+
+    fix = "delete it to fall back to an older checkpoint in the same folder"
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as e:
+        return f"checkpoint {path} cannot be read ({e.strerror or e})"
+    if size == 0:
+        reason = "the file is empty"
+    elif not zipfile.is_zipfile(path):
+        reason = (f"an incomplete zip archive of {size} bytes: its write was cut short"
+                  if head.startswith(b"PK") else
+                  f"{size} bytes that are not a torch checkpoint archive")
+    elif isinstance(err, pickle.UnpicklingError):
+        return (f"checkpoint {path} holds objects other than tensors, numbers, strings and "
+                "containers of them, which microdreamer never unpickles (it could run code): "
+                "saved by another program?")
+    else:
+        reason = f"a damaged archive: {type(err).__name__}"
+    return f"checkpoint {path} is corrupt or truncated ({reason}); {fix}"
+
+
 def load_checkpoint(
     path: str | Path, map_location: Any = "cpu", required: Iterable[str] = ()
 ) -> dict[str, Any]:
@@ -324,10 +351,9 @@ def load_checkpoint(
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # zip, unpickling and EOF errors all mean an unusable file
-        raise CheckpointError(
-            f"checkpoint {path} is corrupt or truncated ({type(e).__name__}: {e}); "
-            "delete it to fall back to an older checkpoint in the same folder"
-        ) from e
+        # One sentence of our own: torch's messages are long and suggest retrying with
+        # weights_only=False, which would run whatever code the file holds.
+        raise CheckpointError(_unreadable_message(path, e)) from None
     if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
         raise CheckpointError(f"{path} is not a microdreamer checkpoint (no '{_FORMAT}' header)")
     if payload.get("version", 0) > _FORMAT_VERSION:

@@ -19,7 +19,9 @@ so after a resume the count is exactly the replay's, and nothing stepped is lost
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import difflib
 import math
 import time
 from dataclasses import dataclass, field
@@ -31,6 +33,7 @@ import numpy as np
 import torch
 
 from .agent import Agent, AgentConfig
+from .agent.presets import ALIASES, PRESETS
 from .replay import Replay
 from .runs import CheckpointError, RunDir, plot_curves, write_gif
 
@@ -69,15 +72,252 @@ class TrainConfig:
     max_ratio: float = 256.0
     env_delay_s: float = 0.0                        # simulate a camera-rate env (sleep/step)
 
+    def __post_init__(self) -> None:
+        # Every value is checked (and numbers given as text, "1e5", converted) when the
+        # config is made, so a bad one fails before a run folder exists: check_config()
+        # does the checks that need the env, the agent preset or files.
+        for name, (kind, low, example) in _FIELD_RULES.items():
+            setattr(self, name, _checked(name, getattr(self, name), kind, low, example))
+        if self.mode not in TRAIN_MODES:
+            raise ConfigError(f"mode={self.mode!r} unknown: use mode=sync or mode=parallel")
+        if self.min_ratio > self.max_ratio:
+            raise ConfigError(f"min_ratio={self.min_ratio:g} is above max_ratio="
+                              f"{self.max_ratio:g}: the parallel mode's ratio stays between "
+                              "them; lower min_ratio or raise max_ratio")
+        if self.target_success is not None and not 0 <= self.target_success <= 1:
+            raise ConfigError(f"target_success={self.target_success:g} is not a success rate "
+                              "in [0, 1]: e.g. target_success=0.9, or null for no early stop")
+        if not self.env:
+            raise ConfigError("env is empty: name an environment id, e.g. env=Maze-v0 "
+                              "(microdreamer list-envs)")
+
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        """Build from a mapping; unknown keys raise a clear error."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known
+        """Build from a mapping; unknown keys and bad values raise a one-line ConfigError."""
+        if not isinstance(data, dict):
+            raise ConfigError(f"a train config is a mapping of TrainConfig fields, got "
+                              f"{type(data).__name__}")
+        known = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(data) - set(known), key=str)
         if unknown:
-            raise ValueError(f"unknown train config key(s) {sorted(unknown)}; known: "
-                             f"{sorted(known)}")
+            near = {k: m[0] for k in unknown
+                    if (m := difflib.get_close_matches(str(k), known, n=1))}
+            hint = ", ".join(near.values() if len(unknown) == 1 else
+                             (f"{m} for {k}" for k, m in near.items()))
+            raise ConfigError(f"unknown train config key(s) {unknown}"
+                              + (f": did you mean {hint}?" if near else
+                                 f"; known: {', '.join(sorted(known))}"))
         return cls(**data)
+
+
+TRAIN_MODES = ("sync", "parallel")
+
+
+class ConfigError(ValueError):
+    """A train config that cannot work; the message (one line) names the key and the fix."""
+
+
+# field: (type, lowest value or None, an example of a good value)
+_FIELD_RULES: dict[str, tuple[str, float | None, str]] = {
+    "env": ("str", None, "env=Maze-v0"),
+    "env_kwargs": ("dict", None, "env_kwargs.max_steps=200"),
+    "preset": ("str", None, "preset=tiny"),
+    "agent": ("dict", None, "agent.lr=1e-3"),
+    "num_envs": ("int", 1, "num_envs=4"),
+    "total_steps": ("int", 1, "total_steps=50000"),
+    "train_ratio": ("pos_float", 0, "train_ratio=64"),
+    "prefill": ("int", 0, "prefill=2000"),
+    "batch_size": ("int?", 1, "batch_size=16"),
+    "batch_length": ("int?", 2, "batch_length=32"),
+    "replay_capacity": ("int", 1, "replay_capacity=500000"),
+    "replay_recency": ("float", 0, "replay_recency=0.0"),
+    "eval_every": ("int", 1, "eval_every=5000"),
+    "eval_episodes": ("int", 1, "eval_episodes=10"),
+    "log_every": ("int", 1, "log_every=1000"),
+    "checkpoint_every": ("int", 1, "checkpoint_every=5000"),
+    "target_success": ("float?", 0, "target_success=0.9"),
+    "seed": ("int", 0, "seed=0"),
+    "device": ("str", None, "device=auto"),
+    "threads": ("int", 1, "threads=2"),
+    "run_dir": ("str", None, "run_dir=runs/maze"),
+    "seed_replay": ("str?", None, "seed_replay=runs/other/replay"),
+    "init_checkpoint": ("str?", None, "init_checkpoint=runs/sim/checkpoints/best.pt"),
+    "mode": ("str", None, "mode=sync"),
+    "min_ratio": ("pos_float", 0, "min_ratio=16"),
+    "max_ratio": ("pos_float", 0, "max_ratio=256"),
+    "env_delay_s": ("float", 0, "env_delay_s=0.05"),
+}
+
+
+def _checked(name: str, value: Any, kind: str, low: float | None, example: str) -> Any:
+    """``value`` of field ``name`` as its type, or a ConfigError naming the field and the fix."""
+    optional = kind.endswith("?")
+    kind = kind.rstrip("?")
+    if value is None and optional:
+        return None
+    shown = repr(value) if isinstance(value, str) else str(value)
+    if kind in ("str", "dict"):
+        want = str if kind == "str" else dict
+        if isinstance(value, Path) and kind == "str":
+            value = str(value)
+        if not isinstance(value, want):
+            what = "a text value" if kind == "str" else "a mapping"
+            raise ConfigError(f"{name}={shown} is not {what} (e.g. {example})")
+        return value
+    number = value
+    if isinstance(value, str):  # YAML reads 1e5 as text; so does a typo
+        try:
+            number = float(value.replace("_", ""))
+        except ValueError:
+            number = None
+    if isinstance(number, bool) or not isinstance(number, int | float | np.integer | np.floating):
+        what = "an integer" if kind == "int" else "a number"
+        raise ConfigError(f"{name}={shown} is not {what}: e.g. {example}"
+                          + (" (or null)" if optional else ""))
+    if not math.isfinite(number):
+        raise ConfigError(f"{name}={shown} is not finite: e.g. {example}")
+    if kind == "int":
+        if number != int(number):
+            raise ConfigError(f"{name}={shown} is not a whole number: e.g. {example}")
+        number = int(number)
+    else:
+        number = float(number)
+    if low is not None and (number <= low if kind == "pos_float" else number < low):
+        bound = f"> {low:g}" if kind == "pos_float" else f">= {low:g}"
+        raise ConfigError(f"{name}={shown} must be {bound}: e.g. {example}")
+    return number
+
+
+def resolve_env_id(name: str) -> str:
+    """The registered Gymnasium id that ``name`` means, or a ConfigError listing ids.
+
+    Any registered id is taken as given (``CartPole-v1``, ``microdreamer/Maze-v0``); an id
+    without a namespace that is registered under ``microdreamer/`` gets it (``Maze-v0``);
+    ``module:Id`` is left to ``gymnasium.make`` (it imports the module first).
+    """
+    from .registration import register_envs
+
+    register_envs()
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"env={name!r} is not an environment id: e.g. env=Maze-v0")
+    if name in gym.registry or ":" in name:
+        return name
+    ours = f"microdreamer/{name}"
+    if "/" not in name and ours in gym.registry:
+        return ours
+    short = sorted(k.split("/", 1)[1] for k in gym.registry if k.startswith("microdreamer/"))
+    near = difflib.get_close_matches(name, list(gym.registry) + short, n=3, cutoff=0.6)
+    hint = f" (did you mean {', '.join(near)}?)" if near else ""
+    raise ConfigError(f"env '{name}' is not a registered environment id{hint}: microdreamer's "
+                      f"are {', '.join(short)} (microdreamer list-envs); any registered "
+                      "Gymnasium id works too (CartPole-v1)")
+
+
+def check_config(cfg: TrainConfig, resume: bool = False) -> AgentConfig:
+    """The checks of a run config that need more than its values; creates nothing.
+
+    The env id is registered and the env builds from ``env_kwargs`` (a missing or empty
+    FromMask mask fails here) with spaces the agent takes; the agent preset and
+    overrides build an AgentConfig whose encoder/decoder keys exist; the device exists;
+    ``init_checkpoint`` is a loadable checkpoint and ``seed_replay`` a folder. Raises
+    ConfigError (one line) and returns the AgentConfig. The real bench (Bench-v0) is not
+    opened here (``microdreamer bench check`` checks it).
+    """
+    from .agent.world_model import _route
+
+    cfg.env = resolve_env_id(cfg.env)
+    if ALIASES.get(cfg.preset, cfg.preset) not in PRESETS:
+        near = difflib.get_close_matches(cfg.preset, [*PRESETS, *ALIASES], n=1)
+        hint = f" (did you mean preset={near[0]}?)" if near else ""
+        raise ConfigError(f"preset={cfg.preset!r} is not an agent size{hint}: use one of "
+                          f"{', '.join(sorted(PRESETS) + sorted(ALIASES))} (YAML presets "
+                          "such as quick are --config)")
+    names = [f.name for f in dataclasses.fields(AgentConfig)]
+    for key in cfg.agent:
+        if key not in names:
+            near = difflib.get_close_matches(str(key), names, n=1)
+            hint = f" (did you mean agent.{near[0]}?)" if near else ""
+            raise ConfigError(f"agent.{key} is not an agent setting{hint}: the AgentConfig "
+                              "fields are in microdreamer/agent/presets.py")
+    try:
+        agent_cfg = AgentConfig.from_preset(cfg.preset, **cfg.agent)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"agent settings {cfg.agent}: {err}") from None
+    if cfg.device != "auto":
+        try:
+            device = torch.device(cfg.device)
+        except RuntimeError:
+            raise ConfigError(f"device={cfg.device!r} unknown: use device=auto, cpu or cuda"
+                              ) from None
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise ConfigError(f"device={cfg.device} but torch finds no CUDA GPU: use "
+                              "device=auto or device=cpu")
+    if cfg.init_checkpoint:
+        from .runs import load_checkpoint
+
+        try:
+            load_checkpoint(cfg.init_checkpoint, required=["agent"])
+        except CheckpointError as err:
+            raise ConfigError(f"init_checkpoint: {err}") from None
+    if cfg.seed_replay and not Path(cfg.seed_replay).is_dir():
+        raise ConfigError(f"seed_replay={cfg.seed_replay}: no such replay folder (a run's "
+                          "replay/, e.g. runs/sim/replay)")
+    if cfg.env == "microdreamer/Bench-v0":
+        return agent_cfg
+    try:
+        env = make_env(cfg)
+    except Exception as err:  # whatever the env raises, it is this config's env that failed
+        raise ConfigError(describe_env_failure(cfg, err)) from None
+    try:
+        obs_space, act_space = env.observation_space, env.action_space
+    finally:
+        env.close()
+    if not isinstance(obs_space, gym.spaces.Dict):
+        shape = getattr(obs_space, "shape", None)
+        raise ConfigError(f"env {cfg.env}: its observation space is a "
+                          f"{type(obs_space).__name__}{f' of shape {shape}' if shape else ''}, "
+                          "not a Dict: microdreamer trains on Dict observations with an "
+                          "'image' (64x64x3 uint8, also drawn in its eval GIFs) and float "
+                          "vectors, as the microdreamer/* envs return; wrap the env to "
+                          "return them")
+    if not (isinstance(act_space, gym.spaces.Discrete)
+            or (isinstance(act_space, gym.spaces.Box) and len(act_space.shape) == 1)):
+        raise ConfigError(f"env {cfg.env}: its action space {act_space} is neither Discrete "
+                          "nor a 1-d Box, which the agent needs")
+    for keys, what in ((agent_cfg.encoder_keys, "encoder"), (agent_cfg.decoder_keys, "decoder")):
+        try:
+            _route(obs_space, keys, what)
+        except ValueError as err:
+            raise ConfigError(f"agent.{what}_keys: {err} of {cfg.env}") from None
+    return agent_cfg
+
+
+def describe_env_failure(cfg: TrainConfig, err: Exception) -> str:
+    """One line on why ``make_env(cfg)`` failed, naming the env_kwargs key when it is one."""
+    import inspect
+    import re
+
+    msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+    if not isinstance(err, ValueError | gym.error.Error):
+        msg = f"{type(err).__name__}: {msg}"
+    bad = re.search(r"unexpected keyword argument '(\w+)'", msg)
+    if bad and bad.group(1) in cfg.env_kwargs:
+        options: list[str] = []
+        with contextlib.suppress(Exception):
+            load = gym.envs.registration.load_env_creator
+            entry = gym.spec(cfg.env).entry_point
+            params = list(inspect.signature(load(entry) if isinstance(entry, str)
+                                            else entry).parameters)
+            if "kwargs" in params and cfg.env.startswith("microdreamer/"):
+                params += list(inspect.signature(load("microdreamer.envs:MicroRobotEnv"))
+                               .parameters)
+            options = [p for p in params if p not in ("self", "kwargs", "render_mode")]
+        near = difflib.get_close_matches(bad.group(1), options, n=1)
+        hint = f" (did you mean env_kwargs.{near[0]}?)" if near else ""
+        return (f"env_kwargs.{bad.group(1)} is not an option of {cfg.env}{hint}"
+                + (f"; its options: {', '.join(options)}" if options else ""))
+    kwargs = f" with env_kwargs {cfg.env_kwargs}" if cfg.env_kwargs else ""
+    return f"env {cfg.env}{kwargs} cannot be made: {msg}"
 
 
 def resolve_device(name: str) -> torch.device:
@@ -161,7 +401,6 @@ class Trainer:
         self.cfg = cfg
         torch.set_num_threads(max(1, cfg.threads))
         torch.manual_seed(cfg.seed)
-        self.run = RunDir(cfg.run_dir)
         self.device = resolve_device(cfg.device)
         probe = make_env(cfg)
         self.obs_space, self.act_space = probe.observation_space, probe.action_space
@@ -170,6 +409,9 @@ class Trainer:
         self.batch_size = cfg.batch_size or self.agent_cfg.batch_size
         self.batch_length = cfg.batch_length or self.agent_cfg.batch_length
         self.agent = Agent(self.obs_space, self.act_space, self.agent_cfg, device=self.device)
+        # The run folder is made only once the env and the agent are built (a bad config
+        # leaves no folder behind; microdreamer.cli checks the whole config before).
+        self.run = RunDir(cfg.run_dir)
         self.replay = Replay(self.run.replay_dir, capacity=cfg.replay_capacity,
                              batch_length=self.batch_length, recency=cfg.replay_recency,
                              seed=cfg.seed)

@@ -7,12 +7,19 @@
 [--target X,Y]``: VIDEO is any file OpenCV reads (mp4, avi) or a folder of images.
 
 Also runnable as ``python -m microdreamer.vision.cli segment|track ...``.
+
+Exit status: 0 done; 2 bad input (a missing or unreadable photo, video or layout, a photo
+with no channel structure), with one ``error: ...`` line and nothing written; 1 ``track``
+found the robot in no frame. ``track`` writes ``--csv`` and ``--overlay`` only when it
+succeeds (through temp files), so an existing file is never emptied or half-written.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import itertools
+import os
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -158,37 +165,96 @@ def track_parser() -> argparse.ArgumentParser:
     return p
 
 
+def read_layout_mask(path: str | Path) -> np.ndarray:
+    """The bool free-space mask of a layout ``.npz`` (``microdreamer segment``'s output).
+
+    Raises ValueError with one plain sentence for a missing, damaged, truncated or
+    foreign file; nothing in it is ever unpickled.
+    """
+    import zipfile
+
+    p = Path(path)
+    fix = "write one with `microdreamer segment PHOTO -o layout.npz`"
+    if not p.is_file():
+        raise ValueError(f"layout '{p}' does not exist")
+    if not zipfile.is_zipfile(p):
+        raise ValueError(f"layout '{p}' is not a layout .npz (not a complete zip archive: "
+                         f"truncated, damaged or another format); {fix}")
+    try:
+        with np.load(p, allow_pickle=False) as data:
+            if "mask" not in data.files:
+                raise KeyError(data.files)
+            mask = np.asarray(data["mask"])
+    except KeyError as e:
+        raise ValueError(f"layout '{p}' holds no 'mask' array (has {e.args[0]}); {fix}"
+                         ) from None
+    except Exception as e:  # noqa: BLE001 - a damaged member, an object array, ...
+        why = ("it holds Python objects, which are never unpickled"
+               if "pickle" in str(e) else f"{type(e).__name__}")
+        raise ValueError(f"layout '{p}' is damaged ({why}); {fix}") from None
+    if mask.ndim != 2 or mask.size == 0 or mask.dtype.kind not in "biuf":
+        raise ValueError(f"layout '{p}': its mask is a {mask.dtype} array of shape "
+                         f"{mask.shape}, not a 2-D image; {fix}")
+    mask = mask.astype(bool) if mask.dtype == bool or mask.max() <= 1 else mask > 127
+    if not mask.any():
+        raise ValueError(f"layout '{p}': its mask has no free channel (all wall); {fix}")
+    return mask
+
+
+def _tmp_beside(path: Path) -> Path:
+    """A temp file next to ``path`` with its suffix (OpenCV picks the codec by it)."""
+    return path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+
+
 def track_main(argv: list[str] | None = None) -> int:
-    """Run ``track``; returns the exit status (0 ok, 2 bad input)."""
+    """Run ``track``; returns the exit status (0 ok, 1 the robot was never found, 2 bad
+    input). ``--csv`` and ``--overlay`` are written to temp files and renamed into place
+    only when the command succeeds: an existing file is never emptied or lost."""
     from microdreamer.vision.detect import Detector, DetectorConfig
     from microdreamer.vision.track import RobotTracker, Status
 
     args = track_parser().parse_args(argv)
+    if not args.area_threshold > 0:
+        return _fail(f"--area-threshold must be > 0 px, got {args.area_threshold}")
+    if not args.fps >= 0:
+        return _fail(f"--fps must be >= 0, got {args.fps}")
     free = None
     if args.layout:
         try:
-            with np.load(args.layout, allow_pickle=False) as data:
-                free = np.asarray(data["mask"], bool)
-        except (OSError, KeyError, ValueError) as e:
-            return _fail(f"cannot read layout '{args.layout}': {e}")
+            free = read_layout_mask(args.layout)
+        except ValueError as e:
+            return _fail(str(e))
+    frames = read_frames(args.video)
+    try:
+        first = next(frames)  # the video is checked before any output is touched
+    except ValueError as e:
+        return _fail(str(e))
     fps = args.fps
     if not fps and not Path(args.video).is_dir():
         cap = cv2.VideoCapture(str(args.video))
         fps = cap.get(cv2.CAP_PROP_FPS) if cap.isOpened() else 0.0
         cap.release()
     fps = fps if fps and fps > 0 else 25.0
+    csv_path = Path(args.csv)
+    overlay = Path(args.overlay) if args.overlay else None
+    for out_path, flag in ((csv_path, "--csv"), (overlay, "--overlay")):
+        if out_path is not None and out_path.is_dir():
+            return _fail(f"{flag} {out_path} is a folder: give a file name")
     tracker: RobotTracker | None = None
     writer = None
     counts: dict[str, int] = {}
-    n = 0
+    n = found = 0
     ms = []
-    Path(args.csv).parent.mkdir(parents=True, exist_ok=True)
+    csv_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp_csv = _tmp_beside(csv_path)
+    tmp_overlay = _tmp_beside(overlay) if overlay else None
+    ok = False
     try:
-        with open(args.csv, "w", newline="") as fh:
+        with open(tmp_csv, "w", newline="") as fh:
             out = csv.writer(fh)
             out.writerow(["frame", "x", "y", "status", "bbox_x", "bbox_y", "bbox_w", "bbox_h",
                           "area", "ms"])
-            for frame in read_frames(args.video):
+            for frame in itertools.chain([first], frames):
                 if tracker is None:
                     mask = None
                     if free is not None and frame is not None:
@@ -199,29 +265,46 @@ def track_main(argv: list[str] | None = None) -> int:
                         area_threshold=args.area_threshold), mask))
                 res = tracker.update(frame)
                 counts[str(res.status)] = counts.get(str(res.status), 0) + 1
+                found += res.center is not None
                 ms.append(res.ms)
                 x, y = ("", "") if res.center is None else (f"{res.center[0]:.2f}",
                                                             f"{res.center[1]:.2f}")
                 bb = res.bbox or ("", "", "", "")
                 out.writerow([n, x, y, str(res.status), *bb, f"{res.area:.0f}",
                               f"{res.ms:.2f}"])
-                if args.overlay and frame is not None:
+                if tmp_overlay is not None and frame is not None:
                     img = overlay_frame(frame, res, args.target)
                     if writer is None:
-                        writer = _open_writer(args.overlay, fps, img.shape[1], img.shape[0])
+                        writer = _open_writer(str(tmp_overlay), fps, img.shape[1],
+                                              img.shape[0])
                     if (img.shape[1], img.shape[0]) == writer[1]:
                         writer[0].write(img)
                 n += 1
+        ok = True
     except ValueError as e:
-        return _fail(str(e))
+        return _fail(str(e).replace(str(tmp_overlay), str(overlay)))
     finally:
         if writer is not None:
             writer[0].release()
+        if not (ok and found):
+            for tmp in (tmp_csv, tmp_overlay):
+                if tmp is not None:
+                    tmp.unlink(missing_ok=True)
+    summary = (f"{n} frames: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+               + f"; {np.mean(ms) if ms else 0:.1f} ms/frame")
+    if not found:
+        print(f"error: the robot was not found in any of the {n} frames ({summary}): check "
+              f"--area-threshold ({args.area_threshold:g} px: the smallest cluster taken for "
+              "the robot)" + (" and --layout" if args.layout else "")
+              + f"; {csv_path} was not written", file=sys.stderr)
+        return 1
+    os.replace(tmp_csv, csv_path)
+    if tmp_overlay is not None and tmp_overlay.exists():
+        os.replace(tmp_overlay, overlay)
     lost = counts.get(str(Status.LOST), 0)
-    print(f"{n} frames: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
-          + f"; {np.mean(ms) if ms else 0:.1f} ms/frame; wrote {args.csv}"
-          + (f" and {args.overlay}" if args.overlay else ""))
-    return 0 if n and lost < n else (0 if n else 2)
+    print(f"{summary}; wrote {csv_path}" + (f" and {overlay}" if overlay else "")
+          + (f" (lost in {lost} of {n} frames)" if lost else ""))
+    return 0
 
 
 def _open_writer(path: str, fps: float, w: int, h: int):

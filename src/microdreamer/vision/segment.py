@@ -19,7 +19,9 @@ Two backends return the same :class:`Segmentation`:
      ends of an interrupted outline join; the two parallel outlines of a channel or of
      a thin wall never do (no point of one lies along the other's direction), so a
      noisy or faint outline no longer lets the channel leak into the walls/outside;
-  5. enclosed regions = 4-connected components of the non-barrier pixels;
+  5. enclosed regions = 4-connected components of the non-barrier pixels (an image
+     with almost no barrier pixels, e.g. sensor noise, has no channel structure: an
+     error says so, as it does when the channel would cover the whole image);
   6. choose which regions are channel: those containing the point prompts, or, with no
      prompt, **the largest enclosed region**: one that meets the image border along
      less than ``port_frac`` (10%) of the border's length (the outside of a chip meets
@@ -378,6 +380,9 @@ def segment_classical(image: np.ndarray, points: np.ndarray | None = None, *,
         raise SegmentationError("image is blank (no contrast): check exposure and focus")
     maps = _barrier_maps(gray, line_px, 6.0, crosshair)
     barrier, thick = maps.lines, maps.thick
+    if barrier.mean() < MIN_BARRIER_FRAC:
+        raise SegmentationError(_no_structure(f"wall or outline pixels: {barrier.mean():.3%} "
+                                              "of the image"))
     n, labels, stats, _ = cv2.connectedComponentsWithStats((~barrier).astype(np.uint8),
                                                            connectivity=4)
     areas = stats[:, cv2.CC_STAT_AREA].copy()
@@ -416,11 +421,28 @@ def segment_classical(image: np.ndarray, points: np.ndarray | None = None, *,
         mask &= ~other | sel
     if cut_ports:
         mask = _cut_ports(mask, pts)
+    if mask.mean() > MAX_CHANNEL_FRAC:
+        raise SegmentationError(_no_structure(f"the channel would be {mask.mean():.1%} of "
+                                              "the image"))
     return Segmentation(mask, "classical", pts, barrier, labels,
                         tuple(int(s) for s in selected))
 
 
 _SPLIT_MARGIN_PX = 1.5
+
+#: Below this fraction of wall/outline pixels an image has no channel structure (noise,
+#: an empty field of view). Measured: the synthetic chips of benchmarks/segmentation.py
+#: (every layout and style, 640x480) 3.6-18%, the lab's chip images 8-82%, uniform or
+#: Gaussian sensor noise (8 and 16 bit) exactly 0.
+MIN_BARRIER_FRAC = 5e-4
+#: A "channel" covering more of the image than this is no channel: nothing bounds it.
+MAX_CHANNEL_FRAC = 0.995
+
+
+def _no_structure(detail: str) -> str:
+    return (f"no channel structure found ({detail}): the image shows no walls or channel "
+            "outlines (noise, an empty field of view, far out of focus?); check the photo: "
+            "a bright-field image of the chip")
 
 
 def _reach(d_other: np.ndarray, walls: np.ndarray, max_extend_px: float,
