@@ -1,35 +1,30 @@
-"""The calibration statistics (benchmarks/calibration.py) and the calibrated defaults."""
+"""The calibration (microdreamer.calibration): statistics, log reader, session factors,
+randomisation coverage, and the calibrated defaults."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from microdreamer.physics import BENCH_UM_PER_PX, PhysicsConfig
+from microdreamer import calibration as cal
+from microdreamer.layouts import from_mask
+from microdreamer.physics import BENCH_UM_PER_PX, PhysicsConfig, Randomization
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 LOGS = SHARED / "bench-logs"
-
-
-def _load_calibration():
-    spec = importlib.util.spec_from_file_location("calibration_bench",
-                                                  ROOT / "benchmarks" / "calibration.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-cal = _load_calibration()
+SESSIONS = (SHARED / "bench-logs", SHARED / "bench-logs-validation")
+CHIP = SHARED / "chips" / "default_segmentation_vascular_large.png"
 
 needs_data = pytest.mark.skipif(
-    not (LOGS.is_dir() and any(LOGS.glob("*.csv"))),
+    not (LOGS.is_dir() and any(LOGS.glob("*.csv")) and CHIP.is_file()),
     reason=f"the lab's bench logs are not here ({LOGS}); they live outside the repository")
+needs_sessions = pytest.mark.skipif(
+    not all(p.is_dir() and any(p.glob("*.csv")) for p in SESSIONS) or not CHIP.is_file(),
+    reason=f"the lab's three bench sessions are not here ({SHARED}); they live outside the "
+           "repository")
 
 
 # Two episodes: rows 0-3 and rows 4-6 (state resets at row 4).
@@ -37,6 +32,8 @@ X = [0, 3, 3, 3, 10, 10, 14]
 Y = [0, 4, 4, 5, 0, 0, 0]
 PIEZO = [2, 1, 1, 4, 2, 2, 1]
 STATE = [0, 1, 2, 3, 0, 1, 2]
+HEADER = ("elapsed_steps,state,agent_location_x,agent_location_y,piezo,vpp,frequency,"
+          "blue_area\n")
 
 
 def test_episode_starts():
@@ -91,10 +88,138 @@ def test_relative_errors_definition():
     assert err["displacement_median_rel_err"] == 0 and err["drift_rel_err"] == 0
 
 
+def test_zero_motion_log_has_defined_errors():
+    """A swarm that never moves (median 0 px): errors are finite, in units of a pixel."""
+    n = 200
+    piezo = np.tile(np.arange(1, 9), n // 8)
+    start = np.zeros(n, bool)
+    start[::50] = True
+    still = cal.motion_statistics(np.full(n, 5), np.full(n, 7), piezo, start)
+    assert still["displacement"]["median"] == 0 and still["displacement"]["p90"] == 0
+    assert still["displacement"]["median_interp"] == 0
+    err = cal.relative_errors(still, still)
+    assert all(np.isfinite(v) for v in err.values() if isinstance(v, float))
+    assert err["displacement_median_rel_err"] == 0 and err["drift_rel_err"] == 0
+    moving = cal.motion_statistics(np.arange(n) * 2, np.full(n, 7), piezo, start)
+    err = cal.relative_errors(moving, still)  # sim moves 2 px/frame, real 0
+    assert err["displacement_median_rel_err"] == pytest.approx(2 / cal.DISPLACEMENT_FLOOR_PX)
+    assert np.isfinite(err["drift_rel_err"]) and np.isfinite(err["lag_profile_rel_err"])
+    # Nothing to compare at all (single-frame episodes): a clear error, not a traceback.
+    none = cal.motion_statistics([1, 2], [1, 2], [1, 1], [True, True])
+    with pytest.raises(cal.CalibrationError, match="no within-episode moves"):
+        cal.relative_errors(none, still)
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+def test_log_reader_errors(tmp_path):
+    with pytest.raises(cal.CalibrationError, match="does not exist"):
+        cal.read_log(tmp_path / "nope.csv")
+    with pytest.raises(cal.CalibrationError, match="is empty"):
+        cal.read_log(_write(tmp_path / "empty.csv", ""))
+    with pytest.raises(cal.CalibrationError, match="no frames"):
+        cal.read_log(_write(tmp_path / "header.csv", HEADER))
+    with pytest.raises(cal.CalibrationError, match=r"\['piezo', 'vpp'\]"):
+        cal.read_log(_write(tmp_path / "cols.csv", "state,agent_location_x,agent_location_y,"
+                            "frequency\n0,1,2,2e6\n"))
+    with pytest.raises(cal.CalibrationError, match="non-numeric value 'abc' on data row 2"):
+        cal.read_log(_write(tmp_path / "text.csv", HEADER + "1,0,5,5,1,10,2e6,100\n"
+                            "2,1,abc,5,1,10,2e6,100\n"))
+    with pytest.raises(cal.CalibrationError, match="piezo must be 0"):
+        cal.read_log(_write(tmp_path / "pzt.csv", HEADER + "1,0,5,5,9,10,2e6,100\n"))
+    (tmp_path / "sub").mkdir()
+    with pytest.raises(cal.CalibrationError, match="no \\*.csv"):
+        cal.session_files([tmp_path / "sub"])
+    log = cal.read_log(_write(tmp_path / "ok.csv", HEADER + "1,0,5,5,1,10,2e6,100\n"
+                              "2,1,6,5,2,10,2e6,100\n3,0,7,5,0,10,2e6,100\n"))
+    assert len(log) == 3 and log.start.tolist() == [True, False, True]
+    assert log.radius_px[0] == pytest.approx(np.sqrt(100 / np.pi))
+
+
+def test_log_of_another_chip_is_a_clear_error(tmp_path):
+    layout = from_mask(np.ones((60, 60), bool), um_per_px=2.0, max_side_px=None)
+    log = cal.read_log(_write(tmp_path / "big.csv", HEADER + "1,0,500,400,1,10,2e6,100\n"
+                              "2,1,501,400,1,10,2e6,100\n"))
+    with pytest.raises(cal.CalibrationError, match="another chip"):
+        cal.check_log_on_chip(log, layout)
+    walls = np.zeros((60, 60), bool)
+    walls[:, :10] = True
+    layout = from_mask(walls, um_per_px=2.0, max_side_px=None, robot_radius_um=2.0)
+    log = cal.read_log(_write(tmp_path / "wall.csv", HEADER + "".join(
+        f"{i},{i},40,{i + 5},1,10,2e6,100\n" for i in range(10))))
+    with pytest.raises(cal.CalibrationError, match="lie on walls"):
+        cal.check_log_on_chip(log, layout)
+
+
+def test_factors_compose_and_randomization_draws_them():
+    cfg = PhysicsConfig()
+    pzt = np.linspace(0.8, 1.25, 8)
+    a = Randomization.apply_factors(cfg, drive=0.7, pzt=pzt, noise=1.3, burst=0.8)
+    v0 = np.asarray(cfg.gain_um_s) + np.asarray(cfg.bias_um_s)
+    v1 = np.asarray(a.gain_um_s) + np.asarray(a.bias_um_s)
+    np.testing.assert_allclose(v1, 0.7 * pzt[:, None] * v0)
+    np.testing.assert_allclose(a.bias_um_s, 0.7 * np.asarray(cfg.bias_um_s))
+    assert a.noise_um == pytest.approx(1.3 * cfg.noise_um)
+    assert a.burst_shape == pytest.approx(0.8 * cfg.burst_shape)
+    b = Randomization.apply_factors(Randomization.apply_factors(cfg, drive=0.5), drive=1.4)
+    np.testing.assert_allclose(b.gain_um_s, Randomization.apply_factors(cfg, drive=0.7).gain_um_s)
+    # Session-factor randomisation alone stays inside its ranges.
+    rnd = Randomization(drive=(0.5, 0.8), noise_scale=(1.1, 1.2))
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        s = rnd.sample(cfg, rng)
+        ratio = np.linalg.norm(s.bias_um_s) / np.linalg.norm(cfg.bias_um_s)
+        assert 0.5 <= ratio <= 0.8 and 1.1 <= s.noise_um / cfg.noise_um <= 1.2
+    with pytest.raises(ValueError, match="randomize.drive"):
+        Randomization(drive=(1.2, 0.5))
+
+
+def _sweep_log(layout, cfg: PhysicsConfig, n: int, seed: int) -> cal.BenchLog:
+    """A simulated sweep log: PZTs in turn (held 6 frames), 10-12 Vpp, 2.4-2.8 MHz,
+    episodes of 250 frames from spread-out starts, positions as the replay moves them."""
+    rng = np.random.default_rng(seed)
+    piezo = np.repeat(rng.integers(1, 9, size=n // 6 + 1), 6)[:n]
+    vpp = np.repeat(rng.uniform(10, 12, size=n // 6 + 1), 6)[:n]
+    freq = np.repeat(rng.uniform(2.4e6, 2.8e6, size=n // 6 + 1), 6)[:n]
+    start = np.zeros(n, bool)
+    start[::250] = True
+    h, w = layout.mask.shape
+    x = np.full(n, w // 2)
+    y = np.full(n, h // 2)
+    idx = np.flatnonzero(start)
+    x[idx] = rng.integers(w // 3, 2 * w // 3, size=len(idx))
+    y[idx] = rng.integers(h // 3, 2 * h // 3, size=len(idx))
+    log = cal.BenchLog(x, y, piezo, vpp, freq, start)
+    xs, ys = cal.replay(log, layout, cfg, seed=seed + 7)
+    return cal.BenchLog(np.rint(xs).astype(np.int64), np.rint(ys).astype(np.int64), piezo, vpp,
+                        freq, start, files=("simulated.csv",))
+
+
+@pytest.fixture(scope="module")
+def chamber():
+    mask = np.zeros((240, 240), bool)
+    mask[8:-8, 8:-8] = True
+    return from_mask(mask, um_per_px=BENCH_UM_PER_PX, max_side_px=None)
+
+
+def test_session_fit_recovers_known_factors(chamber):
+    """Generate a log with known session factors, fit them back: the fit must find the
+    slower drive and the larger noise, not stay at 1."""
+    base = PhysicsConfig()
+    truth = cal.SessionFactors(drive=0.55, noise=1.6)
+    log = _sweep_log(chamber, truth.apply(base), 3000, seed=1)
+    f = cal.fit_session(log, chamber, base, ("drive", "noise"), seed=3, repeats=1)
+    assert f.drive == pytest.approx(truth.drive, rel=0.15)
+    assert f.noise == pytest.approx(truth.noise, rel=0.3)
+
+
 @pytest.fixture(scope="module")
 def bench_slice():
-    log = cal.load_logs(LOGS, max_rows=3000)
-    return log, cal.load_chip(LOGS)
+    logs = cal.load_sessions([LOGS], max_rows=3000)
+    return cal.concat(logs), cal.load_chip(CHIP)
 
 
 @needs_data
@@ -112,6 +237,7 @@ def test_real_log_slice_statistics(bench_slice):
 def test_chip_scale_and_blob_radius(bench_slice):
     log, layout = bench_slice
     assert layout.um_per_px == BENCH_UM_PER_PX and layout.mask.shape == (831, 831)
+    cal.check_log_on_chip(log, layout)
     # The logged blob (median area ~130 px) is a ~15 um swarm at the bench scale.
     r_um = np.median(log.radius_px) * BENCH_UM_PER_PX
     assert 8 <= r_um <= 22
@@ -138,3 +264,41 @@ def test_default_physics_reproduces_displacement(bench_slice):
     # p99 per-frame displacement, ~35 px/frame x 2 um/px x 33 fps ~ 2.3 mm/s).
     fastest = r["p99"] * layout.um_per_px * PhysicsConfig().fps
     assert (cal.open_channel_speed(PhysicsConfig()) < fastest).all()
+
+
+def _outside(f: cal.SessionFactors, rnd: Randomization) -> list[str]:
+    out = []
+    for name, value in (("drive", f.drive), ("resonance_scale", f.resonance),
+                        ("noise_scale", f.noise), ("burst", f.burst)):
+        lo, hi = getattr(rnd, name)
+        if not lo <= value <= hi:
+            out.append(f"{name} {value:.3f} outside ({lo}, {hi})")
+    lo, hi = rnd.pzt
+    out += [f"pzt {v:.3f} outside ({lo}, {hi})" for v in f.pzt if not lo <= v <= hi]
+    return out
+
+
+@needs_sessions
+def test_session_factors_inside_default_randomization():
+    """Coverage, fast: each whole session's drive efficiency and resonance (the factors that
+    differ most between the lab's sessions), fitted on the default physics with the coarse
+    grid, lie inside the default randomisation ranges."""
+    layout = cal.load_chip(CHIP)
+    rnd = Randomization.default()
+    for log in cal.load_sessions(SESSIONS):
+        f = cal.fit_session(log, layout, PhysicsConfig(), cal.SHORT_LOG_FACTORS, repeats=1,
+                            quick=True)
+        assert f.resonance != 1.0 or f.drive != 1.0, "nothing was fitted"
+        assert not _outside(f, rnd), (log.name, f.as_dict())
+
+
+@pytest.mark.slow
+@needs_sessions
+def test_session_factors_inside_default_randomization_full_logs():
+    """Coverage on every whole session with all default factors (per-PZT included), as
+    fitted by the benchmark."""
+    layout = cal.load_chip(CHIP)
+    rnd = Randomization.default()
+    for log in cal.load_sessions(SESSIONS):
+        f = cal.fit_session(log, layout, PhysicsConfig(), cal.DEFAULT_FACTORS)
+        assert not _outside(f, rnd), (log.name, f.as_dict())

@@ -146,7 +146,8 @@ def test_readme_commands_run(chip, tmp_path, capsys, monkeypatch):
     """Every ``microdreamer ...`` line of the README, in order, in a fresh folder (chip.png
     is the README's file name). Training lines run with a budget of seconds (the README's
     ``--name race`` run, resumed, then evaluated, played and diagnosed) or ``--dry-run``;
-    segment and track are in test_vision_cli.py, bench in test_readme_bench.py."""
+    segment and track are in test_vision_cli.py, bench in test_readme_bench.py, calibrate
+    and training on its physics file in test_calibrate_cli.py."""
     monkeypatch.chdir(tmp_path)
     commands = [line.split("#")[0].split()[1:] for line in README.read_text().splitlines()
                 if line.startswith("microdreamer ")]
@@ -154,8 +155,9 @@ def test_readme_commands_run(chip, tmp_path, capsys, monkeypatch):
     for argv in commands:
         command = argv[0]
         name = argv[argv.index("--name") + 1] if "--name" in argv else None
-        if command in ("segment", "track", "bench"):
-            continue
+        if command in ("segment", "track", "bench", "calibrate") or any(
+                a.startswith("physics=") for a in argv):
+            continue  # in their own tests (a calibrated physics file needs `calibrate`)
         if command == "train" and "--resume" in argv:
             argv = [*argv, "total_steps=72"]
         elif command == "train" and name == "race":

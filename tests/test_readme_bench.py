@@ -16,7 +16,8 @@ SHORTEN = {"run": ["--episodes", "1", "--set", "env.max_steps=15"],
            "train": ["total_steps=60", "prefill=30", "eval_every=100000", "eval_episodes=1",
                      "mode=sync", "batch_size=2", "batch_length=8", "train_ratio=1",
                      "env_kwargs.overrides={env.max_steps: 15}"],
-           "check": []}
+           "check": [],
+           "sweep": ["--minutes", "0.05", "--set", "env.max_steps=15"]}
 
 
 def bench_commands() -> list[str]:
@@ -33,7 +34,7 @@ def bench_commands() -> list[str]:
 
 def test_readme_shows_the_bench_guide():
     cmds = bench_commands()
-    assert {shlex.split(c)[2] for c in cmds} == {"check", "run", "train"}, cmds
+    assert {shlex.split(c)[2] for c in cmds} == {"check", "run", "train", "sweep"}, cmds
 
 
 def test_readme_bench_commands_run(tmp_path, monkeypatch):
@@ -51,6 +52,11 @@ def test_readme_bench_commands_run(tmp_path, monkeypatch):
         argv += SHORTEN[argv[1]]
         assert main(argv) == 0, cmd
         assert not session_mod._SESSIONS, f"{cmd} left the bench open"
+    # The guide's calibrate line on the sweep it just recorded (a quick fit).
+    calibrate = next(line for line in README.read_text().splitlines()
+                     if line.startswith("microdreamer calibrate "))
+    assert main([*shlex.split(calibrate.split("#")[0])[1:], "--quick", "--minutes", ""]) == 0
+    assert Path("physics.yaml").is_file()
     assert Path("runs/maze-sim/bench-twin/summary.json").is_file()
     assert Path("runs/maze-twin/config.yaml").is_file()
     assert list(Path("runs/maze-twin/videos").glob("episode_*.mp4"))
@@ -61,4 +67,4 @@ def test_readme_commands_parse(cmd):
     from microdreamer.cli import build_parser
 
     args, extra = build_parser().parse_known_args(shlex.split(cmd)[1:])
-    assert args.bench_command in ("check", "run", "train")
+    assert args.bench_command in ("check", "run", "train", "sweep")

@@ -145,6 +145,9 @@ def apply_overrides(data: dict, overrides: dict) -> dict:
     return data
 
 
+ENV_SHORTHANDS = ("physics", "randomize")
+
+
 def load_config(name_or_path: str | None, overrides: dict, env: str | None = None,
                 notes: list[str] | None = None) -> dict:
     """A YAML preset (a name in ``configs/`` or a file) merged with ``key=value`` overrides.
@@ -154,12 +157,16 @@ def load_config(name_or_path: str | None, overrides: dict, env: str | None = Non
     one without its namespace (``Maze-v0``). A preset's ``env_kwargs`` belong to the
     preset's own env: when another env is named they are dropped (a note is added to
     ``notes``), so that env runs with its own defaults plus the ``env_kwargs.*``
-    overrides given here.
+    overrides given here. ``physics=`` and ``randomize=`` are short for
+    ``env_kwargs.physics=`` and ``env_kwargs.randomize=``.
     """
     from microdreamer.train import resolve_env_id
 
     data = read_config_file(name_or_path) if name_or_path else {}
-    overrides = dict(overrides)
+    # Shorthands for the env options a user sets most (physics=physics.yaml from
+    # `microdreamer calibrate`, randomize=true): they are env_kwargs.
+    overrides = {f"env_kwargs.{k}" if k in ENV_SHORTHANDS else k: v
+                 for k, v in overrides.items()}
     if "env" in overrides:
         named = overrides.pop("env")
         if env is not None and not _same_env(str(env), str(named)):
@@ -176,19 +183,6 @@ def load_config(name_or_path: str | None, overrides: dict, env: str | None = Non
                              "defaults (set env_kwargs.KEY=VALUE to change one)")
         data["env"] = new
     return apply_overrides(data, overrides)
-
-
-def _progress(trainer, record: dict, rate: float) -> None:
-    cfg = trainer.cfg
-    left = max(cfg.total_steps - trainer.env_steps, 0)
-    eta = left / rate if rate > 0 else float("nan")
-    success = record.get("train/success_rate", float("nan"))
-    ret = record.get("train/return", float("nan"))
-    last_eval = trainer.history[-1]["eval/success_rate"] if trainer.history else float("nan")
-    print(f"step {trainer.env_steps:>8d}/{cfg.total_steps}  ep {trainer.episodes:>5d}  "
-          f"success {success:5.2f} (eval {last_eval:4.2f})  return {ret:7.2f}  "
-          f"ratio {trainer.achieved_ratio():6.1f}  {rate:6.1f} steps/s  "
-          f"ETA {eta / 60:6.1f} min", flush=True)
 
 
 def _run_config(args: argparse.Namespace) -> tuple[dict, list[str]]:
@@ -285,7 +279,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     created = not run.exists()
     print(f"run folder: {cfg.run_dir}")
     try:
-        summary = train(cfg, resume=bool(args.resume), progress=_progress)
+        from microdreamer.progress import TrainProgress
+
+        with TrainProgress() as progress:
+            summary = train(cfg, resume=bool(args.resume), progress=progress)
     except FileExistsError as err:
         raise CLIError(str(err)) from None
     except BaseException:
@@ -348,10 +345,12 @@ def _load_run(run: str, spaces: tuple | None = None):
 
 def cmd_eval(args: argparse.Namespace) -> int:
     """Evaluate a run's best checkpoint greedily; print and save the metrics."""
+    from microdreamer.progress import EpisodeProgress
     from microdreamer.train import evaluate
 
     cfg, agent, path = _load_run(args.run)
-    result = evaluate(agent, cfg, args.episodes, seed=args.seed)
+    with EpisodeProgress(args.episodes) as bar:
+        result = evaluate(agent, cfg, args.episodes, seed=args.seed, on_episode=bar.episode_done)
     result["checkpoint"] = str(path)
     print(json.dumps(result, indent=2))
     (Path(args.run) / "eval.json").write_text(json.dumps(result, indent=2))
@@ -396,6 +395,7 @@ examples:
   microdreamer train Racetrack-v0 total_steps=100000 train_ratio=128
   microdreamer train Maze-v0 --config quick            # a few-minute smoke run
   microdreamer train FromMask-v0 env_kwargs.path=chip.png
+  microdreamer train physics=physics.yaml randomize=true   # a calibrated bench session
   microdreamer train Vascular-v0 --dry-run             # check the config, create nothing
   microdreamer train --resume runs/maze-20261213-101500   # continue after a crash
 
@@ -408,7 +408,9 @@ Keys are TrainConfig fields (see microdreamer/train.py): env, env_kwargs, preset
 (size1m|tiny|small|medium|large|lab), agent (AgentConfig overrides), num_envs,
 total_steps, train_ratio (replayed steps per env step), prefill, eval_every, mode
 (sync|parallel), min_ratio, max_ratio, target_success, device, seed_replay,
-init_checkpoint, ...
+init_checkpoint, ... physics= and randomize= are short for env_kwargs.physics=
+(a preset name, or a physics YAML from `microdreamer calibrate`) and
+env_kwargs.randomize=.
 
 The whole config is checked before the run folder is made: a bad value, env, preset or
 file is one "error: ..." line, exit status 2, and nothing is created.
@@ -502,6 +504,10 @@ def main(argv: list[str] | None = None) -> int:
         from microdreamer.vision.cli import segment_main, track_main
 
         return int((segment_main if argv[0] == "segment" else track_main)(argv[1:]) or 0)
+    if argv and argv[0] == "calibrate":
+        from microdreamer.calibration import calibrate_main
+
+        return int(calibrate_main(argv[1:]) or 0)
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
     # key=value overrides may also follow options (train Maze-v0 --name x steps=10).

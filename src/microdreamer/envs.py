@@ -56,8 +56,9 @@ class MicroRobotEnv(gym.Env):
         layout: a :class:`Layout`, a generator name (``maze``, ``vascular``, ``racetrack``,
             ``aneurysm``, ``channel``) or a mask path (PNG/NPY/NPZ).
         layout_kwargs: keyword arguments of the generator or of ``from_mask``.
-        physics: :class:`PhysicsConfig`, dict of its fields, or a preset name: ``bench``
-            (the calibrated default) or ``lab_sim`` (the lab's kinematic simulator).
+        physics: :class:`PhysicsConfig`, dict of its fields, a preset name: ``bench``
+            (the calibrated default) or ``lab_sim`` (the lab's kinematic simulator), or a
+            physics YAML file (``.yaml``/``.yml``, e.g. from ``microdreamer calibrate``).
         reward: :class:`RewardConfig` or dict.
         flow_speed_um_s, flow_pulse_amplitude, flow_pulse_hz: flow (needs inlet/outlet).
         randomize: domain randomisation per episode (True for the default spreads).
@@ -96,6 +97,10 @@ class MicroRobotEnv(gym.Env):
             physics = PhysicsConfig.lab_sim()
         elif physics == "bench":
             physics = PhysicsConfig()
+        elif isinstance(physics, str) and physics.lower().endswith((".yaml", ".yml")):
+            from .calibration import read_physics_file  # `microdreamer calibrate`'s output
+
+            physics = read_physics_file(physics)
         self.physics_cfg = _build(PhysicsConfig, physics, "physics")
         flow_updates = {k: v for k, v in (("flow_speed_um_s", flow_speed_um_s),
                                           ("flow_pulse_amplitude", flow_pulse_amplitude),

@@ -100,11 +100,14 @@ def run_parallel(trainer: Any, progress: Any | None = None, sync_every: int = 10
     t0, steps0 = time.time(), trainer.env_steps
     last_log = trainer.env_steps
     metrics: dict[str, float] = {}
+    tick = getattr(progress, "tick", None)
     thread.start()
     try:
         while not stop.is_set() or trainer.env_steps < cfg.prefill and thread.is_alive():
             if trainer.reached_target():
                 break
+            if tick is not None:
+                tick(trainer)
             ready = trainer.env_steps >= cfg.prefill and len(trainer.replay) >= \
                 trainer.batch_length
             if not ready or trainer.achieved_ratio() > controller.target:

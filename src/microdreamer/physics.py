@@ -155,12 +155,54 @@ class PhysicsConfig:
 
 @dataclass
 class Randomization:
-    """Domain randomisation ranges (relative spreads; 0 disables each).
+    """Domain randomisation, sampled per episode.
 
-    Sampled per episode: per-PZT gain scale and rotation, bias, resonance (bubble radius),
-    noise scale, flow speed and initial swarm radius.
+    Per-session factors (``microdreamer.calibration.SessionFactors``), each a range
+    ``(low, high)`` drawn log-uniformly, ``(1, 1)`` disables it; they act as in
+    :meth:`apply_factors`:
+
+    * ``drive``: overall drive efficiency (every PZT's push and the bias);
+    * ``resonance_scale``: scale of ``bubble_radius_um`` (where the bubbles resonate);
+    * ``noise_scale``: scale of ``noise_um``;
+    * ``pzt``: each PZT's efficiency, drawn independently per PZT;
+    * ``burst``: scale of ``burst_shape`` (not fitted per session by default).
+
+    Further relative spreads (0 disables each; uniform in ``1 +- spread``): ``gain`` (per
+    PZT gain scale), ``gain_rotation_deg``, ``bias_um_s`` (absolute, um/s), ``resonance``
+    (bubble radius), ``noise``, ``flow`` and ``radius`` (initial swarm radius).
+
+    Derivation of :meth:`default`: the factors ``drive, resonance, noise, pzt``
+    (``microdreamer.calibration.DEFAULT_FACTORS``) fitted on top of the default
+    :class:`PhysicsConfig` to each of the lab's three bench sessions of 2024-04-24 (each
+    CSV one session), once on the whole session and once on every 4th episode
+    (``calibration.fit_session``; the same fits as ``factors_on_defaults`` in
+    ``benchmarks/results/calibration.json``):
+
+    ============ ============= ============= ============= ============ ==============
+    factor        191451        203652        201505        extremes     default range
+    ============ ============= ============= ============= ============ ==============
+    drive         0.86 / 1.30   1.36 / 1.83   0.66 / 0.81   0.66-1.83    0.53-2.30
+    resonance     0.77 / 0.77   1.00 / 1.08   0.69 / 0.56   0.56-1.08    0.45-1.35
+    noise         1.00 / 1.00   0.84 / 0.84   0.42 / 0.71   0.42-1.00    0.34-1.25
+    pzt (min-max) 0.67-1.77     0.51-1.83     0.50-1.78     0.50-1.83    0.40-2.30
+    ============ ============= ============= ============= ============ ==============
+
+    (whole session / every 4th episode; pzt: the extremes of both fits). Each range is the
+    extremes widened by a factor 1.25 on both sides (a chosen 25% margin: three sessions
+    are few, and a session's factors move by up to 35% between the two fits above). The
+    burst shape is not a session factor: fitting it lowered one session's errors and
+    raised another's (``explain`` in the benchmark), so ``burst`` stays (1, 1). The remaining
+    spreads are not fitted to the logs: the gain rotation (15 deg) and the flow (30%) and
+    initial radius (20%) spreads are kept from the earlier defaults; the old ``gain``
+    (25%), ``noise`` (30%), ``bias_um_s`` (8 um/s) and ``resonance`` (10%) spreads are
+    replaced by the fitted ranges above.
     """
 
+    drive: tuple = (1.0, 1.0)
+    resonance_scale: tuple = (1.0, 1.0)
+    noise_scale: tuple = (1.0, 1.0)
+    pzt: tuple = (1.0, 1.0)
+    burst: tuple = (1.0, 1.0)
     gain: float = 0.0
     gain_rotation_deg: float = 0.0
     bias_um_s: float = 0.0
@@ -169,16 +211,58 @@ class Randomization:
     flow: float = 0.0
     radius: float = 0.0
 
+    _RANGES = ("drive", "resonance_scale", "noise_scale", "pzt", "burst")
+
+    def __post_init__(self) -> None:
+        for name in self._RANGES:
+            lo, hi = (float(v) for v in getattr(self, name))
+            if not 0 < lo <= hi:
+                raise ValueError(f"randomize.{name} must be a range (low, high) with "
+                                 f"0 < low <= high, got {getattr(self, name)}")
+            setattr(self, name, (lo, hi))
+
     @classmethod
     def default(cls) -> Randomization:
-        """Spreads sized to the variation between the lab's two bench runs."""
-        return cls(gain=0.25, gain_rotation_deg=15.0, bias_um_s=8.0, resonance=0.1,
-                   noise=0.3, flow=0.3, radius=0.2)
+        """Ranges that contain every fitted bench session with a margin (see the class doc)."""
+        return cls(drive=(0.53, 2.3), resonance_scale=(0.45, 1.35), noise_scale=(0.34, 1.25),
+                   pzt=(0.4, 2.3), gain_rotation_deg=15.0, flow=0.3, radius=0.2)
+
+    @staticmethod
+    def apply_factors(cfg: PhysicsConfig, drive: float = 1.0, pzt=None, noise: float = 1.0,
+                      burst: float = 1.0, resonance: float = 1.0) -> PhysicsConfig:
+        """``cfg`` with per-session factors: the one definition of how they act.
+
+        PZT *i*'s open-channel velocity at the reference drive, ``g_i + b``, becomes
+        ``drive * pzt_i * (g_i + b)`` and the bias ``drive * b`` (so the gains become
+        ``drive * (pzt_i (g_i + b) - b)``); ``noise_um`` is multiplied by ``noise``,
+        ``burst_shape`` by ``burst`` and ``bubble_radius_um`` by ``resonance``. Factors
+        compose by multiplication.
+        """
+        gain = np.asarray(cfg.gain_um_s, dtype=np.float64)
+        bias = np.asarray(cfg.bias_um_s, dtype=np.float64)
+        e = np.ones(len(gain)) if pzt is None else np.asarray(pzt, dtype=np.float64)
+        if e.shape != (len(gain),):
+            raise ValueError(f"pzt factors: expected {len(gain)} values, got {e.shape}")
+        new_gain = drive * (e[:, None] * (gain + bias) - bias)
+        return replace(cfg, gain_um_s=tuple(map(tuple, new_gain)), bias_um_s=tuple(drive * bias),
+                       noise_um=cfg.noise_um * noise, burst_shape=cfg.burst_shape * burst,
+                       bubble_radius_um=cfg.bubble_radius_um * resonance)
 
     def sample(self, cfg: PhysicsConfig, rng: np.random.Generator) -> PhysicsConfig:
         """A randomised copy of ``cfg``."""
-        if not any(getattr(self, f.name) for f in fields(self)):
+        ranges = self._RANGES
+        if not (any(getattr(self, n)[0] != getattr(self, n)[1] for n in ranges)
+                or any(getattr(self, f.name) for f in fields(self) if f.name not in ranges)):
             return cfg
+
+        def draw(name: str, size: int | None = None):
+            lo, hi = getattr(self, name)
+            return np.exp(rng.uniform(np.log(lo), np.log(hi), size=size))
+
+        n = len(cfg.gain_um_s)
+        cfg = self.apply_factors(cfg, drive=float(draw("drive")), pzt=draw("pzt", n),
+                                 noise=float(draw("noise_scale")), burst=float(draw("burst")),
+                                 resonance=float(draw("resonance_scale")))
         gain = np.asarray(cfg.gain_um_s, dtype=np.float64)
         scale = 1 + self.gain * rng.uniform(-1, 1, size=(len(gain), 1))
         angle = np.radians(self.gain_rotation_deg) * rng.uniform(-1, 1, size=len(gain))

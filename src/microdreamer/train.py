@@ -24,6 +24,7 @@ import dataclasses
 import difflib
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -359,8 +360,11 @@ def make_vector_env(cfg: TrainConfig) -> gym.vector.VectorEnv:
 
 
 def evaluate(agent: Agent, cfg: TrainConfig, episodes: int, seed: int,
-             gif_path: Path | None = None) -> dict[str, float]:
-    """Greedy episodes on a fresh env: success rate, return, steps to target, collisions."""
+             gif_path: Path | None = None,
+             on_episode: Callable[[bool], None] | None = None) -> dict[str, float]:
+    """Greedy episodes on a fresh env: success rate, return, steps to target, collisions.
+
+    ``on_episode(success)`` is called after each episode (a progress bar)."""
     env = make_env(cfg)
     successes, returns, lengths, collisions, frames = [], [], [], [], []
     for ep in range(episodes):
@@ -378,6 +382,8 @@ def evaluate(agent: Agent, cfg: TrainConfig, episodes: int, seed: int,
             col += int(info.get("collided", False))
             done = term or trunc
         successes.append(bool(info.get("is_success", False)))
+        if on_episode is not None:
+            on_episode(successes[-1])
         returns.append(ret)
         lengths.append(n)
         collisions.append(col)
@@ -419,6 +425,9 @@ class Trainer:
         self.env_steps = 0
         self.updates = 0
         self.episodes = 0
+        # Measured costs of this process's work (for the progress bar's ETA).
+        self.env_seconds, self.env_steps_timed = 0.0, 0
+        self.update_seconds, self.updates_timed = 0.0, 0
         self.best_success = -1.0
         self.history: list[dict[str, float]] = []
         self.started = time.time()
@@ -479,6 +488,7 @@ class Trainer:
     # ------------------------------------------------------------------ training
     def train_step(self) -> dict[str, float]:
         """One gradient update on a replay batch; stops the run on non-finite losses."""
+        t0 = time.perf_counter()
         batch = self.replay.sample(self.batch_size, self.batch_length)
         try:
             metrics = self.agent.train(batch)
@@ -488,6 +498,8 @@ class Trainer:
                                    f"{self.ckpts.latest()}") from None
             raise
         self.updates += 1
+        self.update_seconds += time.perf_counter() - t0
+        self.updates_timed += 1
         return metrics
 
     def updates_due(self, new_env_steps: int) -> float:
@@ -546,7 +558,11 @@ class Trainer:
 
     def log_progress(self, metrics: dict[str, float], rate: float,
                      progress: Any | None) -> None:
-        """Log training metrics, episode statistics and rates every ``log_every`` steps."""
+        """Log training metrics, episode statistics and rates every ``log_every`` steps.
+
+        ``progress`` is a callable ``(trainer, record, rate)`` or an object with that as its
+        ``log`` method (and ``tick(trainer)``, called often: see
+        :class:`microdreamer.progress.TrainProgress`)."""
         record = {f"train/{k}": v for k, v in metrics.items()}
         record.update(self.collector.episode_stats())
         record.update({"updates": self.updates, "steps_per_s": rate,
@@ -554,7 +570,7 @@ class Trainer:
                        "episodes": self.episodes})
         self.logger.log(self.env_steps, record)
         if progress is not None:
-            progress(self, record, rate)
+            getattr(progress, "log", progress)(self, record, rate)
 
     def finish(self) -> dict[str, Any]:
         """Final evaluation (unless one just ran), checkpoint, summary."""
@@ -572,8 +588,11 @@ class Trainer:
         owed = 0.0
         metrics: dict[str, float] = {}
         t0, steps0, last_log = time.time(), self.env_steps, self.env_steps
+        tick = getattr(progress, "tick", None)
         while self.env_steps < cfg.total_steps and not self.reached_target():
             n = self.collector.step()
+            if tick is not None:
+                tick(self)
             if self.env_steps >= cfg.prefill and len(self.replay) >= self.batch_length:
                 owed += self.updates_due(n)
                 while owed >= 1.0:
@@ -636,6 +655,7 @@ class Collector:
     def step(self) -> int:
         """Record the current obs of every env, act, step; return the env steps added."""
         t, n = self.trainer, self.n
+        start = time.perf_counter()
         t.replay.add_batch({**self.obs, "action": self.last_action, "reward": self.reward,
                             "is_first": self.is_first, "is_terminal": self.is_terminal})
         t.env_steps += n
@@ -656,6 +676,8 @@ class Collector:
             self.returns.append(float(self.ep_return[i]))
             self.successes.append(bool(success[i]))
         self.ep_return[self.is_first | self.done] = 0.0
+        t.env_seconds += time.perf_counter() - start
+        t.env_steps_timed += n
         return n
 
     def episode_stats(self, window: int = 20) -> dict[str, float]:

@@ -1,4 +1,4 @@
-"""``microdreamer bench check | run | train``: the bench (or, with ``--twin``, its twin).
+"""``microdreamer bench check | run | train | sweep``: the bench (or, with ``--twin``, its twin).
 
 * ``bench check CONFIG``: every instrument answers (``*IDN?``, the error queue, the
   relay board), a frame arrives (size, rate), every output reads back off.
@@ -8,12 +8,17 @@
   the parallel actor/learner and the adaptive ratio (``configs/bench.yaml``); pass
   ``init_checkpoint=runs/SIM/checkpoints/best.pt`` to start from a simulation run, whose
   agent settings are then taken over.
+* ``bench sweep --config CONFIG --minutes M -o sweep.csv --chip-out chip.png``: record a
+  calibration sweep (random PZTs, the frequency stepped over the limits' range), one CSV
+  row per camera frame in the lab's log format, and the chip mask in the same pixels, for
+  ``microdreamer calibrate sweep.csv --chip chip.png -o physics.yaml``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -150,7 +155,7 @@ def train_config(config_path: Path, twin: bool, overrides: dict[str, Any], name:
 
 def cmd_train(args: argparse.Namespace) -> int:
     """``bench train``: train on the bench with the run folder of ``microdreamer train``."""
-    from microdreamer.cli import _progress
+    from microdreamer.progress import TrainProgress
     from microdreamer.train import TrainConfig, train
 
     cfg = _load(args)  # validated before anything is created
@@ -161,16 +166,137 @@ def cmd_train(args: argparse.Namespace) -> int:
     except (TypeError, ValueError) as err:
         raise SystemExit(f"error: {err}") from None
     print(f"run folder: {tcfg.run_dir} ({'twin' if args.twin else 'bench'}: {cfg.source})")
-    summary = train(tcfg, progress=_progress)
+    with TrainProgress() as progress:
+        summary = train(tcfg, progress=progress)
     summary.pop("history", None)
     (Path(tcfg.run_dir) / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
     return 0
 
 
+# ---------------------------------------------------------------------- sweep
+def _number_list(text: str, what: str) -> list[float]:
+    from microdreamer.cli import CLIError
+
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise CLIError(f"{what} {text!r}: give comma-separated numbers, e.g. "
+                       f"{'2.1e6,2.5e6,2.9e6' if 'freq' in what else '6,10,14'}") from None
+    if not values or not all(math.isfinite(v) for v in values):
+        raise CLIError(f"{what} {text!r}: give comma-separated finite numbers")
+    return values
+
+
+def _output_file(path: str, what: str, suffix: str | None = None) -> Path:
+    from microdreamer.cli import CLIError
+
+    p = Path(path)
+    if p.is_dir():
+        raise CLIError(f"{what} '{p}' is a folder: give a file name, e.g. {p / 'sweep.csv'}")
+    if not p.parent.is_dir():
+        raise CLIError(f"{what} '{p}': the folder '{p.parent}' does not exist (create it "
+                       "first)")
+    if suffix is not None and p.suffix.lower() != suffix:
+        raise CLIError(f"{what} '{p}' must be a {suffix} file (the chip mask for "
+                       "`calibrate --chip`)")
+    return p
+
+
+def sweep_plan(args: argparse.Namespace):
+    """Check the sweep's arguments and config; (config, policy, csv, chip). Raises
+    CLIError (exit 2) before anything is opened or driven."""
+    from microdreamer.cli import CLIError
+
+    from .config import BenchConfigError, load_bench_config
+    from .sweep import SWEEP_OVERRIDES, SweepPolicy, frequency_levels
+
+    if args.episodes is not None:
+        if args.episodes < 1:
+            raise CLIError(f"--episodes must be >= 1, got {args.episodes}")
+    elif not (math.isfinite(args.minutes) and args.minutes > 0):
+        raise CLIError(f"--minutes must be > 0, got {args.minutes:g}")
+    if args.freq_every < 0:
+        raise CLIError(f"--freq-every must be >= 0 (0: one frequency per episode), got "
+                       f"{args.freq_every}")
+    if args.freq_levels < 1:
+        raise CLIError(f"--freq-levels must be >= 1, got {args.freq_levels}")
+    out = _output_file(args.out, "-o")
+    chip = _output_file(args.chip_out or str(out.with_name(f"{out.stem}_chip.png")),
+                        "--chip-out", ".png")
+    if chip.resolve() == out.resolve():
+        raise CLIError(f"-o and --chip-out are the same file '{out}'")
+    freqs = _number_list(args.freqs, "--freqs") if args.freqs else None
+    vpps = _number_list(args.vpp, "--vpp") if args.vpp else None
+    overrides = {**_overrides(args.set or []), **SWEEP_OVERRIDES}
+    if vpps is not None:
+        overrides["env.vpp_rule"] = None   # the given levels, not the amplitude rule
+    try:
+        cfg = load_bench_config(_config_path(args.config), twin=args.twin,
+                                overrides=overrides)
+    except BenchConfigError as err:
+        raise CLIError(str(err)) from None
+    lim = cfg.limits
+    f_lo, f_hi = lim.freq_hz
+    if freqs is None:
+        freqs = frequency_levels(lim.freq_hz, args.freq_levels)
+    bad = [f for f in freqs if not f_lo <= f <= f_hi]
+    if bad:
+        raise CLIError(f"--freqs {bad[0]:g} Hz is outside the bench limits {f_lo / 1e6:g}.."
+                       f"{f_hi / 1e6:g} MHz (limits.freq_hz in {cfg.source})")
+    vpps = vpps or [cfg.env.drive_vpp]
+    bad = [v for v in vpps if not 0 < v <= lim.vpp[1]]
+    if bad:
+        raise CLIError(f"--vpp {bad[0]:g} is outside (0, {lim.vpp[1]:g}] Vpp (limits.vpp in "
+                       f"{cfg.source})")
+    policy = SweepPolicy(lim.n_pzt, freqs, vpps, args.freq_every, seed=args.seed)
+    return cfg, policy, out, chip
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """``bench sweep``: a calibration sweep log and the chip mask it was tracked on."""
+    from microdreamer.calibration import BENCH_FPS
+    from microdreamer.physics import BENCH_UM_PER_PX
+
+    from .env import BenchEnv
+    from .session import BENCH_ERRORS
+    from .sweep import record_sweep
+
+    cfg, policy, out, chip = sweep_plan(args)   # bad input: exit 2, nothing driven
+    goal = f"{args.episodes} episodes" if args.episodes is not None else \
+        f"{args.minutes:g} min"
+    print(f"sweep ({'twin' if args.twin else 'bench'}: {cfg.source}): {goal}, PZTs "
+          f"1..{policy.n_pzt} at random, frequencies "
+          f"{', '.join(f'{f / 1e6:.4g}' for f in policy.freqs_hz)} MHz "
+          f"({'one per episode' if not policy.freq_every else f'every {policy.freq_every} steps'})"
+          f", {'/'.join(f'{v:g}' for v in policy.vpps)} Vpp"
+          f"{' (env.vpp_rule applies)' if cfg.env.vpp_rule and not args.vpp else ''}",
+          flush=True)
+    env = None
+    try:
+        env = BenchEnv(cfg, twin=args.twin)
+        res = record_sweep(env, out, chip, minutes=None if args.episodes else args.minutes,
+                           episodes=args.episodes, policy=policy, seed=args.seed,
+                           log=lambda m: print(m, flush=True))
+        um = env.layout.um_per_px
+    except BENCH_ERRORS as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    finally:
+        if env is not None:
+            env.close()            # outputs off, instruments closed
+    print(f"wrote {res.csv} ({res.rows} frames, {res.minutes:.2f} min at {res.fps:g} fps, "
+          f"{res.log_episodes} episodes, {res.lost_frames} frames without the robot left out; "
+          f"{res.seconds:.0f} s) and the chip mask {res.chip}; outputs off")
+    extra = "" if um == BENCH_UM_PER_PX else f" --um-per-px {um:g}"
+    extra += "" if res.fps == BENCH_FPS else f" --fps {res.fps:g}"
+    print(f"next: microdreamer calibrate {res.csv} --chip {res.chip}{extra} -o physics.yaml")
+    return 0
+
+
 def add_parser(sub) -> None:
     """Add ``bench`` and its subcommands to the ``microdreamer`` parser."""
-    p = sub.add_parser("bench", help="the real bench (or --twin): check | run | train",
+    p = sub.add_parser("bench", help="the real bench (or --twin): check | run | train | sweep",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     bsub = p.add_subparsers(dest="bench_command", required=True)
     shipped = ", ".join(sorted(c.stem for c in CONFIGS.glob("*.yaml")))
@@ -202,3 +328,28 @@ def add_parser(sub) -> None:
     q.add_argument("--runs", default="runs", help="parent folder of run folders")
     common(q)
     q.set_defaults(func=cmd_train)
+
+    q = bsub.add_parser("sweep", help="record a calibration sweep log (for `calibrate`)")
+    q.add_argument("--config", required=True, help=f"bench YAML (shipped: {shipped})")
+    when = q.add_mutually_exclusive_group()
+    when.add_argument("--minutes", type=float, default=5.0,
+                      help="log length in minutes at the camera rate (default 5)")
+    when.add_argument("--episodes", type=int, default=None,
+                      help="or this many episodes (env.max_steps steps each at most)")
+    q.add_argument("-o", "--out", default="sweep.csv", help="the CSV log to write")
+    q.add_argument("--chip-out", default=None, metavar="CHIP.png",
+                   help="the chip mask PNG in the log's pixels (default: next to the CSV, "
+                   "NAME_chip.png)")
+    q.add_argument("--freqs", default=None, metavar="HZ,HZ,...",
+                   help="frequency levels in Hz (default: --freq-levels over limits.freq_hz)")
+    q.add_argument("--freq-levels", type=int, default=4,
+                   help="levels spanning limits.freq_hz when --freqs is not given (default 4)")
+    q.add_argument("--freq-every", type=int, default=8,
+                   help="steps per frequency level; 0: one level per episode (default 8)")
+    q.add_argument("--vpp", default=None, metavar="V,V,...",
+                   help="Vpp levels, one drawn per step (default: env.drive_vpp, with "
+                   "env.vpp_rule when set)")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--set", nargs="*", default=[], help="bench YAML overrides key=value")
+    common(q)
+    q.set_defaults(func=cmd_sweep)

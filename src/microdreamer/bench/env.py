@@ -121,6 +121,10 @@ class BenchEnv(gym.Env):
         self._writer = None
         self._trail: list[tuple[float, float]] = []
         self._in_contact = False
+        # Optional per-frame hook of ``step``: called as ``frame_hook(obs, pzt, freq_hz,
+        # vpp)`` for every camera frame a step reads (the applied drive), e.g. by
+        # ``bench sweep``'s recorder (bench/sweep.py). None: no hook.
+        self.frame_hook = None
 
     # ------------------------------------------------------------------ set-up
     def _setup_layout(self) -> None:
@@ -405,6 +409,8 @@ class BenchEnv(gym.Env):
             lost = False
             for _ in range(e.frame_skip):
                 obs = self._frame()
+                if self.frame_hook is not None:
+                    self.frame_hook(obs, pzt, freq, vpp)
                 if obs.status == Status.LOST:
                     self._lost += 1
                     if self._lost >= self.cfg.safety.lost_frames:

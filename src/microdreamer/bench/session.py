@@ -63,15 +63,15 @@ def twin_physics(spec: Any) -> Any:
     if spec == "lab_sim":
         return PhysicsConfig.lab_sim()
     if isinstance(spec, str):
-        from pathlib import Path
+        from microdreamer.calibration import read_physics_file  # `microdreamer calibrate`'s
 
-        import yaml
-
-        p = Path(spec)
-        if not p.is_file():
-            raise BenchError(f"twin.physics: '{spec}' is neither bench, lab_sim nor a file")
-        spec = yaml.safe_load(p.read_text()) or {}
-        spec = spec.get("physics", spec)
+        try:
+            spec = read_physics_file(spec)
+        except FileNotFoundError:
+            raise BenchError(f"twin.physics: '{spec}' is neither bench, lab_sim nor a file "
+                             "(write one with `microdreamer calibrate`)") from None
+        except ValueError as err:
+            raise BenchError(f"twin.physics: {err}") from None
     if isinstance(spec, dict):
         try:
             return PhysicsConfig().with_updates(**{k: tuple(map(tuple, v)) if k == "gain_um_s"
