@@ -41,14 +41,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from common import out_path, parser, write_result  # noqa: E402
+from common import LAB_CHIP, LAB_SESSIONS, out_path, parser, write_result  # noqa: E402
 
 from microdreamer import calibration as cal  # noqa: E402
 from microdreamer.physics import BENCH_DIRECTIONS, PhysicsConfig, Randomization  # noqa: E402
 
-DATA = ROOT.parent / "shared" / "data"
-DEFAULT_LOGS = (DATA / "bench-logs", DATA / "bench-logs-validation")
-DEFAULT_CHIP = DATA / "chips" / "default_segmentation_vascular_large.png"
+DEFAULT_LOGS, DEFAULT_CHIP = LAB_SESSIONS, LAB_CHIP
 NAME = "calibration"
 TARGET_INSAMPLE = 0.15
 TARGET_HELDOUT = 0.20

@@ -18,6 +18,11 @@ from importlib import metadata
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+# The lab's real data (outside the repository, ../shared/data; see its README): each bench
+# log CSV is one session, and the vascular chip those logs were tracked on.
+LAB_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+LAB_SESSIONS = (LAB_DATA / "bench-logs", LAB_DATA / "bench-logs-validation")
+LAB_CHIP = LAB_DATA / "chips" / "default_segmentation_vascular_large.png"
 PACKAGES = ("microdreamer", "numpy", "scipy", "torch", "gymnasium",
             "opencv-contrib-python-headless", "stable-baselines3", "sheeprl")
 

@@ -1,17 +1,22 @@
-"""Parallel actor/learner against the synchronous loop on a slow (camera-rate) env.
+"""Parallel actor/learner and Ray env actors against the synchronous loop on a slow env.
 
-Both train the same agent on the same task with the env slowed to ``--env-rate`` steps/s
+All train the same agent on the same task with the env slowed to ``--env-rate`` steps/s
 (a sleep per step, as a bench camera imposes). The sync loop alternates stepping and
 training at a fixed ratio; the parallel loop trains while the env waits, with the
-adaptive ratio between ``--min-ratio`` and ``--max-ratio``. Headline:
+adaptive ratio between ``--min-ratio`` and ``--max-ratio``; ``mode=ray`` steps
+``--ray-actors`` such envs at once (one per Ray env actor, a local Ray unless
+``--ray-address``) for one learner, with the same adaptive ratio. Headline:
 ``wallclock_speedup`` (sync wall time / parallel wall time to the success threshold; when
-a run never reaches it, its whole wall time is a lower bound) and ``achieved_ratio``.
-Both use a training preset (by default ``configs/default.yaml``, the agent settings of
-``make run``) with one env, the env delay, the budget and the ratios changed.
+a run never reaches it, its whole wall time is a lower bound), ``achieved_ratio``, and
+``ray_wallclock_speedup`` / ``ray_achieved_ratio`` (sync against Ray, measured in the
+same run; the Ray wall time includes starting Ray and its actors). All use a training
+preset (by default ``configs/default.yaml``, the agent settings of ``make run``) with one
+env per actor, the env delay, the budget and the ratios changed.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import time
 
 try:
@@ -20,6 +25,9 @@ try:
 except ImportError:
     from benchmarks.common import parser, write_result
     from benchmarks.training import plot_success, preset, run, wall_to
+
+QUICK_AGENT = dict(deter=32, hidden=32, stoch=4, classes=4, blocks=1, units=32, cnn_depth=4,
+                   mlp_layers=1, fused_norm=False)
 
 
 def main() -> None:
@@ -34,6 +42,8 @@ def main() -> None:
     p.add_argument("--max-ratio", type=float, default=512.0)
     p.add_argument("--cells", type=int, default=2)
     p.add_argument("--config", default="default", help="training preset (default: make run's)")
+    p.add_argument("--ray-actors", type=int, default=4, help="Ray env actors (0: no Ray row)")
+    p.add_argument("--ray-address", default=None, help="Ray cluster (default: a local Ray)")
     args = p.parse_args()
     base = preset(args.config, args.cells, env="microdreamer/Maze-v0",
                   env_delay_s=1.0 / args.env_rate, num_envs=1, total_steps=args.budget,
@@ -42,10 +52,21 @@ def main() -> None:
     base.pop("train_ratio", None)
     if args.quick:
         base.update(total_steps=300, prefill=100, eval_every=150, eval_episodes=2,
-                    target_success=None, env_delay_s=0.005)
+                    target_success=None, env_delay_s=0.005, batch_size=4, batch_length=16)
+        # A micro agent (as the tests use): the smoke run checks the loops, not the speed.
+        base["agent"] = {**base.get("agent", {}), **QUICK_AGENT}
+        args.train_ratio, args.min_ratio, args.max_ratio = 16.0, 8.0, 32.0
+        args.ray_actors = min(args.ray_actors, 2)
     sync = run("sync", **base, mode="sync", train_ratio=args.train_ratio)
     par = run("parallel", **base, mode="parallel", min_ratio=args.min_ratio,
               max_ratio=args.max_ratio)
+    runs = {"sync": sync, "parallel": par}
+    if args.ray_actors > 0 and importlib.util.find_spec("ray") is None:
+        print("note: Ray is not installed (pip install 'microdreamer[ray]'): no Ray row")
+    elif args.ray_actors > 0:
+        runs["ray"] = run("ray", **base, mode="ray", min_ratio=args.min_ratio,
+                          max_ratio=args.max_ratio, ray_actors=args.ray_actors,
+                          ray_address=args.ray_address)
     t_sync = wall_to(sync["history"], args.threshold)
     t_par = wall_to(par["history"], args.threshold)
     reached = {"sync": t_sync is not None, "parallel": t_par is not None}
@@ -56,8 +77,16 @@ def main() -> None:
                 "sync_wall_s": round(t_sync, 1), "parallel_wall_s": round(t_par, 1),
                 "reached_threshold": reached, "env_rate": args.env_rate,
                 "threshold": args.threshold}
-    path = write_result("parallel", args, headline, {"sync": sync, "parallel": par}, started)
-    plot_success({"sync": sync["history"], "parallel": par["history"]},
+    if "ray" in runs:
+        ray = runs["ray"]
+        t_ray = wall_to(ray["history"], args.threshold)
+        reached["ray"] = t_ray is not None
+        t_ray = t_ray if t_ray is not None else ray["wall_s"]
+        headline.update({"ray_wallclock_speedup": round(t_sync / t_ray, 2),
+                         "ray_achieved_ratio": round(ray["train_ratio_achieved"], 1),
+                         "ray_wall_s": round(t_ray, 1), "ray_actors": args.ray_actors})
+    path = write_result("parallel", args, headline, runs, started)
+    plot_success({name: r["history"] for name, r in runs.items()},
                  path.with_suffix(".png"), x="wall_s", xlabel="wall-clock s",
                  threshold=args.threshold)
 

@@ -147,7 +147,7 @@ def test_readme_commands_run(chip, tmp_path, capsys, monkeypatch):
     is the README's file name). Training lines run with a budget of seconds (the README's
     ``--name race`` run, resumed, then evaluated, played and diagnosed) or ``--dry-run``;
     segment and track are in test_vision_cli.py, bench in test_readme_bench.py, calibrate
-    and training on its physics file in test_calibrate_cli.py."""
+    and training on its physics file in test_calibrate_cli.py, sweep in test_ray_mode.py."""
     monkeypatch.chdir(tmp_path)
     commands = [line.split("#")[0].split()[1:] for line in README.read_text().splitlines()
                 if line.startswith("microdreamer ")]
@@ -155,7 +155,7 @@ def test_readme_commands_run(chip, tmp_path, capsys, monkeypatch):
     for argv in commands:
         command = argv[0]
         name = argv[argv.index("--name") + 1] if "--name" in argv else None
-        if command in ("segment", "track", "bench", "calibrate") or any(
+        if command in ("segment", "track", "bench", "calibrate", "sweep") or any(
                 a.startswith("physics=") for a in argv):
             continue  # in their own tests (a calibrated physics file needs `calibrate`)
         if command == "train" and "--resume" in argv:
@@ -193,7 +193,7 @@ BAD = [
                                 "microdreamer/Maze-v0 (did you mean env_kwargs.max_steps?)"),
     (["Racetrack-v0", "env_kwargs.layout_kwargs.cells=2"], "unexpected keyword argument "
                                                            "'cells'"),
-    (["mode=ray"], "mode='ray' unknown"),
+    (["mode=rey"], "mode='rey' unknown"),
     (["device=gpu"], "device='gpu' unknown"),
     (["total_steps=[1,"], "override total_steps=[1,: the value is not valid YAML"),
     (["env_kwargs.max_steps.x=1"], "env_kwargs.max_steps is 60, not a mapping"),

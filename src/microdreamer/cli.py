@@ -386,6 +386,76 @@ def cmd_play(args: argparse.Namespace) -> int:
     return 0
 
 
+SWEEP_HELP = """\
+Train several configs, each with every seed, as Ray tasks (microdreamer/distributed.py):
+each run is a normal `microdreamer train` run in runs/<name>/<config>-seed<N>/;
+the summaries go to runs/<name>/sweep.json.
+
+examples:
+  microdreamer sweep quick --seeds 0,1,2                 # a local Ray on this machine
+  microdreamer sweep a.yaml b.yaml --seeds 0,1 --address auto   # a running Ray cluster
+  microdreamer sweep quick total_steps=5000 --seeds 0,1  # key=value applies to every run
+
+Every config is checked before any run starts (bad input: one "error: ..." line, exit
+status 2, nothing created). Needs Ray: pip install 'microdreamer[ray]'.
+"""
+
+
+def _seed_list(text: str) -> list[int]:
+    seeds = []
+    for part in text.split(","):
+        try:
+            seed = int(part.strip())
+        except ValueError:
+            raise CLIError(f"--seeds {text}: '{part.strip()}' is not a whole number (e.g. "
+                           "--seeds 0,1,2)") from None
+        if seed < 0 or seed in seeds:
+            raise CLIError(f"--seeds {text}: seeds are distinct whole numbers >= 0 (e.g. "
+                           "--seeds 0,1,2)")
+        seeds.append(seed)
+    return seeds
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """Run configs x seeds as Ray tasks (distributed.sweep); print and save the summaries."""
+    from microdreamer.distributed import SweepError, ray_available, sweep
+    from microdreamer.runs import RunDir
+
+    names = [c for c in args.configs if "=" not in c]
+    overrides = parse_overrides([c for c in args.configs if "=" in c] + args.overrides)
+    if not names:
+        raise CLIError("sweep needs at least one CONFIG (a preset name or a YAML file), e.g. "
+                       "microdreamer sweep quick --seeds 0,1")
+    seeds = _seed_list(args.seeds)
+    if not ray_available():
+        raise CLIError("sweep needs Ray: pip install 'microdreamer[ray]'")
+    parent = Path(args.runs) / (args.name or RunDir.new_name("sweep"))
+    if parent.exists():
+        raise CLIError(f"sweep folder {parent} exists: pick another --name")
+    configs, stems = [], []
+    for name in names:
+        data = load_config(name, overrides)
+        stem = Path(name).stem if Path(name).is_file() else name
+        stem = stem if stem not in stems else f"{stem}-{len(stems)}"
+        stems.append(stem)
+        for seed in seeds:
+            configs.append({**data, "seed": seed, "run_dir": str(parent / f"{stem}-seed{seed}")})
+    print(f"sweep: {len(configs)} runs in {parent}")
+    try:
+        summaries, failed = sweep(configs, address=args.address), None
+    except SweepError as err:
+        summaries, failed = err.summaries, err
+    brief = [{k: v for k, v in s.items() if k != "history"} for s in summaries]
+    parent.mkdir(parents=True, exist_ok=True)
+    (parent / "sweep.json").write_text(json.dumps(brief, indent=2))
+    print(json.dumps(brief, indent=2))
+    print(f"wrote {parent / 'sweep.json'}")
+    if failed is not None:
+        print(f"error: {failed}", file=sys.stderr)
+        return 1
+    return 0
+
+
 TRAIN_HELP = """\
 Train DreamerV3 on an environment and write runs/<name>/ (config.yaml,
 metrics.jsonl, tb/, checkpoints/, replay/, gifs/, plots/).
@@ -407,7 +477,8 @@ with its own defaults plus your env_kwargs.KEY=VALUE overrides.
 Keys are TrainConfig fields (see microdreamer/train.py): env, env_kwargs, preset
 (size1m|tiny|small|medium|large|lab), agent (AgentConfig overrides), num_envs,
 total_steps, train_ratio (replayed steps per env step), prefill, eval_every, mode
-(sync|parallel), min_ratio, max_ratio, target_success, device, seed_replay,
+(sync|parallel|ray), min_ratio, max_ratio, ray_actors, ray_address, target_success,
+device, seed_replay,
 init_checkpoint, ... physics= and randomize= are short for env_kwargs.physics=
 (a preset name, or a physics YAML from `microdreamer calibrate`) and
 env_kwargs.randomize=.
@@ -478,9 +549,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_play)
 
+    p = sub.add_parser("sweep", help="train several configs x seeds as Ray tasks",
+                       description=SWEEP_HELP,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("configs", nargs="+", metavar="CONFIG",
+                   help="YAML preset names or files; key=value overrides apply to every run")
+    p.add_argument("--seeds", default="0", help="comma-separated seeds (default: 0)")
+    p.add_argument("--address", default=None,
+                   help="Ray cluster address (auto, HOST:6379, ray://HOST:10001; default: "
+                        "start a local Ray)")
+    p.add_argument("--name", default=None, help="sweep folder name (default: sweep + time)")
+    p.add_argument("--runs", default="runs", help="parent folder of the sweep folder")
+    p.set_defaults(func=cmd_sweep, overrides=[])
+
     # Listed for --help; main() hands their arguments to microdreamer.vision.cli.
     sub.add_parser("segment", help="segment a chip photo into a layout (segment --help)")
     sub.add_parser("track", help="track the microrobot in a video (track --help)")
+    sub.add_parser("calibrate", help="fit the simulator to bench sweep logs (calibrate --help)")
 
     from microdreamer.bench.cli import add_parser as add_bench_parser
 

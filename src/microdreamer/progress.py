@@ -4,8 +4,8 @@ The ETA of a training run counts the work still to do, each part at its measured
 the env steps left at the seconds per env step seen so far, and the updates left (the
 updates the training ratio still owes) at the seconds per update seen so far. During the
 random prefill no update has run yet, so the bar says so instead of extrapolating from
-the prefill's speed (which has no updates in it). With the parallel actor/learner the two
-run at the same time and the ETA is the larger of the two.
+the prefill's speed (which has no updates in it). With the parallel actor/learner (and
+Ray's env actors) the two run at the same time and the ETA is the larger of the two.
 
 On a terminal the bar redraws in place; in a log file (no terminal) rich draws nothing
 live, and the per-``log_every`` lines printed through :meth:`TrainProgress.log` remain.
@@ -57,7 +57,7 @@ class TrainProgress:
         if trainer.updates_timed == 0:
             return None if left_updates > 0 else left_env * t_env
         t_update = trainer.update_seconds / trainer.updates_timed
-        if cfg.mode == "parallel":
+        if cfg.mode in ("parallel", "ray"):
             return max(left_env * t_env, left_updates * t_update)
         return left_env * t_env + left_updates * t_update
 

@@ -68,10 +68,12 @@ class TrainConfig:
     run_dir: str = "runs/default"
     seed_replay: str | None = None                  # pre-fill from another run's replay
     init_checkpoint: str | None = None              # fine-tune from another run's weights
-    mode: str = "sync"                              # "sync" or "parallel" (see parallel.py)
+    mode: str = "sync"                              # "sync", "parallel" or "ray" (distributed.py)
     min_ratio: float = 16.0                         # parallel mode: adaptive ratio bounds
     max_ratio: float = 256.0
     env_delay_s: float = 0.0                        # simulate a camera-rate env (sleep/step)
+    ray_actors: int = 2                             # ray mode: env actors (num_envs each)
+    ray_address: str | None = None                  # ray mode: cluster; None = a local Ray
 
     def __post_init__(self) -> None:
         # Every value is checked (and numbers given as text, "1e5", converted) when the
@@ -80,7 +82,11 @@ class TrainConfig:
         for name, (kind, low, example) in _FIELD_RULES.items():
             setattr(self, name, _checked(name, getattr(self, name), kind, low, example))
         if self.mode not in TRAIN_MODES:
-            raise ConfigError(f"mode={self.mode!r} unknown: use mode=sync or mode=parallel")
+            raise ConfigError(f"mode={self.mode!r} unknown: use mode=sync, mode=parallel or "
+                              "mode=ray")
+        if self.ray_address is not None and not self.ray_address.strip():
+            raise ConfigError("ray_address is empty: null starts a local Ray; else auto, "
+                              "HOST:6379 or ray://HOST:10001")
         if self.min_ratio > self.max_ratio:
             raise ConfigError(f"min_ratio={self.min_ratio:g} is above max_ratio="
                               f"{self.max_ratio:g}: the parallel mode's ratio stays between "
@@ -111,7 +117,7 @@ class TrainConfig:
         return cls(**data)
 
 
-TRAIN_MODES = ("sync", "parallel")
+TRAIN_MODES = ("sync", "parallel", "ray")
 
 
 class ConfigError(ValueError):
@@ -147,6 +153,8 @@ _FIELD_RULES: dict[str, tuple[str, float | None, str]] = {
     "min_ratio": ("pos_float", 0, "min_ratio=16"),
     "max_ratio": ("pos_float", 0, "max_ratio=256"),
     "env_delay_s": ("float", 0, "env_delay_s=0.05"),
+    "ray_actors": ("int", 1, "ray_actors=4"),
+    "ray_address": ("str?", None, "ray_address=auto"),
 }
 
 
@@ -227,6 +235,10 @@ def check_config(cfg: TrainConfig, resume: bool = False) -> AgentConfig:
     from .agent.world_model import _route
 
     cfg.env = resolve_env_id(cfg.env)
+    if cfg.mode == "ray":
+        from .distributed import check_ray
+
+        check_ray(cfg)
     if ALIASES.get(cfg.preset, cfg.preset) not in PRESETS:
         near = difflib.get_close_matches(cfg.preset, [*PRESETS, *ALIASES], n=1)
         hint = f" (did you mean preset={near[0]}?)" if near else ""
@@ -697,15 +709,24 @@ def _expand(mask: np.ndarray, like: np.ndarray) -> np.ndarray:
 
 
 def train(cfg: TrainConfig, resume: bool = False, progress: Any | None = None) -> dict[str, Any]:
-    """Train (synchronously or with the parallel actor/learner) and return the summary."""
+    """Train (synchronously, with the parallel actor/learner or with Ray env actors) and
+    return the summary."""
+    if cfg.mode == "ray":
+        from .distributed import check_ray
+
+        check_ray(cfg)  # before the run folder is made
     trainer = Trainer(cfg, resume=resume)
     try:
         if cfg.mode == "parallel":
             from .parallel import run_parallel
 
             return run_parallel(trainer, progress=progress)
+        if cfg.mode == "ray":
+            from .distributed import run_ray
+
+            return run_ray(trainer, progress=progress)
         if cfg.mode != "sync":
-            raise ValueError(f"train mode '{cfg.mode}' unknown; use 'sync' or 'parallel'")
+            raise ValueError(f"train mode '{cfg.mode}' unknown; use {', '.join(TRAIN_MODES)}")
         return trainer.run_loop(progress=progress)
     finally:
         trainer.close()
