@@ -37,17 +37,7 @@ TWIN = CONFIGS / "twin_maze.yaml"
 SIM_ENV_KW = {"layout_kwargs": {"cells": 2}, "max_steps": 60}
 
 
-@pytest.fixture(autouse=True)
-def no_session_left():
-    """Every test must leave no bench open (nothing driven, nothing held)."""
-    assert not session_mod._SESSIONS, "a previous test left a bench open"
-    yield
-    left = list(session_mod._SESSIONS)
-    # Close what was left so one failure does not cascade, then fail this test.
-    for entry in list(session_mod._SESSIONS.values()):
-        entry[0].close()
-    session_mod._SESSIONS.clear()
-    assert not left, f"the package left bench session(s) open: {left}"
+pytestmark = pytest.mark.usefixtures("no_bench_session_left")
 
 
 def _sim_run(root: Path, name: str, **env_kw) -> Path:

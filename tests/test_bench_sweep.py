@@ -31,16 +31,7 @@ TWIN = CONFIGS / "twin_maze.yaml"
 FAST = ["env.max_steps=20", "twin.px_per_mask_px=1.5"]
 
 
-@pytest.fixture(autouse=True)
-def no_session_left():
-    """Every test must leave no bench open."""
-    assert not session_mod._SESSIONS, "a previous test left a bench open"
-    yield
-    left = list(session_mod._SESSIONS)
-    for entry in list(session_mod._SESSIONS.values()):
-        entry[0].close()
-    session_mod._SESSIONS.clear()
-    assert not left, f"the package left bench session(s) open: {left}"
+pytestmark = pytest.mark.usefixtures("no_bench_session_left")
 
 
 def _outputs_off(world) -> bool:
