@@ -38,6 +38,7 @@ from .agent.presets import ALIASES, PRESETS
 from .replay import Replay
 from .runs import CheckpointError, RunDir, plot_curves, write_gif
 
+WARMUP_UPDATES = 3  # updates per process left out of the timing (see Trainer)
 ACTION_KEYS = ("action", "reward", "is_first", "is_terminal")
 
 
@@ -437,9 +438,12 @@ class Trainer:
         self.env_steps = 0
         self.updates = 0
         self.episodes = 0
-        # Measured costs of this process's work (for the progress bar's ETA).
+        # Measured costs of this process's work (for the progress bar's ETA). The first
+        # updates of a process are not timed: they carry one-time warm-up (kernel
+        # compilation, allocator growth) and made the first ETA ~10x too long.
         self.env_seconds, self.env_steps_timed = 0.0, 0
         self.update_seconds, self.updates_timed = 0.0, 0
+        self._warmup_updates = WARMUP_UPDATES
         self.best_success = -1.0
         self.history: list[dict[str, float]] = []
         self.started = time.time()
@@ -510,8 +514,11 @@ class Trainer:
                                    f"{self.ckpts.latest()}") from None
             raise
         self.updates += 1
-        self.update_seconds += time.perf_counter() - t0
-        self.updates_timed += 1
+        if self._warmup_updates:
+            self._warmup_updates -= 1
+        else:
+            self.update_seconds += time.perf_counter() - t0
+            self.updates_timed += 1
         return metrics
 
     def updates_due(self, new_env_steps: int) -> float:
