@@ -44,8 +44,11 @@ def resume(run_dir: Path, budget: int | None, threads: int | None) -> dict[str, 
         last = m["wall_s"]
         m["wall_s"] += offset
     offset += last
+    from microdreamer.progress import TrainProgress
+
     started = time.time()
-    summary = train(TrainConfig.from_dict(data), resume=True)
+    with TrainProgress() as progress:
+        summary = train(TrainConfig.from_dict(data), resume=True, progress=progress)
     later = [{**h, "wall_s": h["wall_s"] + offset} for h in summary["history"]]
     summary["history"] = [{k: m[k] for k in later[0] if k in m} for m in earlier] + later \
         if later else earlier

@@ -105,12 +105,20 @@ def write_result(name: str, args: argparse.Namespace, headline: dict, detail: di
     return path
 
 
-def in_fresh_process(script: str, args: list[str], what: str) -> dict:
+def in_fresh_process(script: str, args: list[str], what: str,
+                     env: dict[str, str | None] | None = None) -> dict:
     """Run ``script`` with ``args`` in a new Python process; return the JSON it prints on a
     ``RESULT `` line (a fresh process per timed configuration keeps earlier models' allocator
-    and compile-cache state out of the figures)."""
+    and compile-cache state out of the figures). ``env``: variables to set (or, with the
+    value ``None``, to remove) in the child's environment."""
+    child = dict(os.environ)
+    for key, value in (env or {}).items():
+        if value is None:
+            child.pop(key, None)
+        else:
+            child[key] = value
     run = subprocess.run([sys.executable, str(Path(script).resolve()), *args],
-                         capture_output=True, text=True, timeout=1800)
+                         capture_output=True, text=True, timeout=1800, env=child)
     for line in run.stdout.splitlines():
         if line.startswith("RESULT "):
             return json.loads(line[7:])

@@ -65,6 +65,7 @@ def main() -> None:
     from microdreamer.bench.config import load_bench_config
     from microdreamer.bench.env import BenchEnv, run_policy
     from microdreamer.cli import _load_run
+    from microdreamer.progress import TrainProgress
     from microdreamer.train import TrainConfig, train
 
     work = Path(tempfile.mkdtemp(prefix="mdbench-finetune-"))
@@ -104,7 +105,8 @@ def main() -> None:
             overrides.update(preset=sim["preset"], agent=sim["agent"])
         data = train_config(config, True, overrides, name, str(work / "runs"))
         t0 = time.time()
-        summary = train(TrainConfig.from_dict(data))
+        with TrainProgress() as progress:
+            summary = train(TrainConfig.from_dict(data), progress=progress)
         summary["wall_s"] = time.time() - t0
         runs[name] = summary
         print(f"{name}: steps_to_90 {summary['steps_to_90']}, final "

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from microdreamer.progress import TrainProgress
 from microdreamer.train import TrainConfig, train
 
 
@@ -33,7 +34,8 @@ def run(name: str, out_dir: Path | None = None, **cfg: Any) -> dict[str, Any]:
     parent = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="mdbench-"))
     cfg.setdefault("run_dir", str(parent / name))
     started = time.time()
-    summary = train(TrainConfig(**cfg))
+    with TrainProgress() as progress:  # the live bar on a terminal, the 1,000-step lines
+        summary = train(TrainConfig(**cfg), progress=progress)
     summary["wall_s"] = time.time() - started
     summary["config"] = cfg
     return summary

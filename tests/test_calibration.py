@@ -211,8 +211,12 @@ def test_session_fit_recovers_known_factors(chamber):
     base = PhysicsConfig()
     truth = cal.SessionFactors(drive=0.55, noise=1.6)
     log = _sweep_log(chamber, truth.apply(base), 3000, seed=1)
-    f = cal.fit_session(log, chamber, base, ("drive", "noise"), seed=3, repeats=1)
+    steps = []
+    f = cal.fit_session(log, chamber, base, ("drive", "noise"), seed=3, repeats=1,
+                        on_step=steps.append)
     assert f.drive == pytest.approx(truth.drive, rel=0.15)
+    # The progress bar's total is the number of simulations the fit really runs.
+    assert len(steps) == cal.fit_steps(("drive", "noise")) == 11
     assert f.noise == pytest.approx(truth.noise, rel=0.3)
 
 
@@ -286,9 +290,11 @@ def test_session_factors_inside_default_randomization():
     layout = cal.load_chip(CHIP)
     rnd = Randomization.default()
     for log in cal.load_sessions(SESSIONS):
+        steps = []
         f = cal.fit_session(log, layout, PhysicsConfig(), cal.SHORT_LOG_FACTORS, repeats=1,
-                            quick=True)
+                            quick=True, on_step=steps.append)
         assert f.resonance != 1.0 or f.drive != 1.0, "nothing was fitted"
+        assert len(steps) == cal.fit_steps(cal.SHORT_LOG_FACTORS, quick=True)
         assert not _outside(f, rnd), (log.name, f.as_dict())
 
 

@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import pytest
 from rich.console import Console
 
-from microdreamer.progress import EpisodeProgress, TrainProgress
+from microdreamer.progress import EpisodeProgress, StepProgress, TrainProgress
 
 
 def _trainer(env_steps=0, updates=0, mode="sync", history=()):
@@ -59,5 +59,14 @@ def test_episode_progress_counts_successes():
     with EpisodeProgress(4, console=Console(file=out, force_terminal=True, width=120)) as p:
         for ok in (True, False, True, True):
             p.episode_done(ok)
-        assert p._bar.tasks[0].completed == 4
+        assert p.completed == 4
     assert "success 0.75" in out.getvalue()
+
+
+def test_step_progress_shows_each_step():
+    out = io.StringIO()
+    with StepProgress(3, "fit", console=Console(file=out, force_terminal=True, width=120)) as p:
+        for name in ("resonance", "drive", "noise round 0"):
+            p.advance(f"{name}: drive 0.90")
+        assert p.completed == 3
+    assert "noise round 0: drive 0.90" in out.getvalue() and "3/3" in out.getvalue()

@@ -131,3 +131,69 @@ def test_every_shipped_config_builds_its_run_and_agent_config(name):
     cfg = TrainConfig(**load_config(name, {}))
     AgentConfig.from_preset(cfg.preset, **cfg.agent)
     assert cfg.env in gym.registry
+
+
+def test_thread_governor_drops_to_one_thread_while_cores_are_shared():
+    """Slow updates at full threads (another process holds a core) switch to one thread;
+    the periodic probe returns to full threads once they are faster again."""
+    import torch
+
+    from microdreamer.agent.runtime import ThreadGovernor
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        gov = ThreadGovernor(2, probe_every=6, first_probe=100)
+        for s in (0.5, 0.55, 0.6, 1.6, 0.5):  # one hiccup is not sharing
+            gov.observe(s)
+        assert gov.threads == 2
+        gov.observe(5.0)
+        gov.observe(5.5)  # two slow updates in a row: shared cores
+        assert gov.threads == 1 and torch.get_num_threads() == 1
+        for _ in range(6):
+            gov.observe(0.9)
+        assert gov.threads == 2  # the probe
+        gov.observe(5.0)  # still shared: back to one thread
+        assert gov.threads == 1
+        for _ in range(6):
+            gov.observe(0.9)
+        gov.observe(0.5)  # the cores are free again: full threads stay
+        assert gov.threads == 2 and torch.get_num_threads() == 2
+        for s in (0.55, 0.5, 0.6, 0.5, 0.5, 0.5):
+            gov.observe(s)
+        assert gov.threads == 1  # the probe of one thread ...
+        gov.observe(0.9)  # ... is slower: back to full threads
+        assert gov.threads == 2 and gov.switches == 6
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_thread_governor_finds_shared_cores_at_the_start():
+    """A run that starts beside a busy process (every full-thread update slow) moves to one
+    thread at its first probe."""
+    import torch
+
+    from microdreamer.agent.runtime import ThreadGovernor
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        gov = ThreadGovernor(2, first_probe=3)
+        for _ in range(3):
+            gov.observe(5.0)
+        assert gov.threads == 1
+        gov.observe(0.9)  # the probe wins
+        for _ in range(10):
+            gov.observe(0.9)
+        assert gov.threads == 1 and torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_thread_governor_with_one_thread_does_nothing():
+    from microdreamer.agent.runtime import ThreadGovernor
+
+    gov = ThreadGovernor(1)
+    for s in (0.5, 5.0, 5.0, 5.0):
+        gov.observe(s)
+    assert gov.threads == 1 and gov.switches == 0

@@ -716,7 +716,8 @@ def fit_session(log: BenchLog, layout: Layout, shared: PhysicsConfig,
                 factors: Sequence[str] = DEFAULT_FACTORS, seed: int = 0,
                 real: dict | None = None, repeats: int | None = None,
                 start: SessionFactors | None = None, record: list | None = None,
-                quick: bool = False) -> SessionFactors:
+                quick: bool = False, on_step: Callable[[dict], None] | None = None
+                ) -> SessionFactors:
     """Fit the per-session factors named in ``factors`` on top of ``shared`` to one log.
 
     1. ``drive`` (and ``pzt``): secant steps on the drift at ``DRIFT_LAG`` (all frames):
@@ -733,7 +734,9 @@ def fit_session(log: BenchLog, layout: Layout, shared: PhysicsConfig,
        PZT has few frames (``PZT_PRIOR_FRAMES``).
 
     A short log is replayed ``repeats`` times (default :func:`_repeats_for`) and pooled.
-    ``record`` (a list) receives the searched points; ``quick`` searches a coarser grid.
+    ``record`` (a list) receives the searched points, and ``on_step`` is called with each
+    (a progress bar: :func:`fit_steps` says how many there will be); ``quick`` searches a
+    coarser grid.
     """
     unknown = set(factors) - set(FACTOR_NAMES)
     if unknown:
@@ -746,6 +749,11 @@ def fit_session(log: BenchLog, layout: Layout, shared: PhysicsConfig,
     drives = drives_of(log, shared.n_pzt)
     f = replace(start) if start is not None else SessionFactors(pzt=(1.0,) * shared.n_pzt)
     record = [] if record is None else record
+
+    def note(entry: dict) -> None:
+        record.append(entry)
+        if on_step is not None:
+            on_step(entry)
 
     def stats(fac: SessionFactors) -> dict:
         return sim_statistics(log, layout, fac.apply(shared), seed, drives, repeats=repeats)
@@ -764,7 +772,7 @@ def fit_session(log: BenchLog, layout: Layout, shared: PhysicsConfig,
             sim = stats(fac)
             overall, per = _drift_ratio(sim["drift"], real["drift"], real["count"])
             overall = max(overall, 0.02)
-            record.append({"step": "drive", **fac.as_dict(),
+            note({"step": "drive", **fac.as_dict(),
                            "drift_rel_err": relative_errors(sim, real)["drift_rel_err"]})
             elastic = 1.0
             here = (math.log(fac.drive), math.log(overall))
@@ -790,7 +798,7 @@ def fit_session(log: BenchLog, layout: Layout, shared: PhysicsConfig,
 
     if "resonance" in factors:
         # First, from the prior's centre: the resonance and the drive level together.
-        f = _fit_resonance(f, stats, real, record, quick)
+        f = _fit_resonance(f, stats, real, note, quick)
     if "drive" in factors or "pzt" in factors:
         f = drive_steps(f, 2 if "resonance" in factors else 3)
     noise_fit = [n for n in ("noise", "burst") if n in factors]
@@ -806,14 +814,29 @@ def fit_session(log: BenchLog, layout: Layout, shared: PhysicsConfig,
             key = (round(fac.noise, 4), round(fac.burst, 4))
             if key not in cache:
                 cache[key] = _noise_loss(stats(fac), real)
-                record.append({"step": f"noise round {rnd}", **fac.as_dict(),
-                               "loss": cache[key]})
+                note({"step": f"noise round {rnd}", **fac.as_dict(), "loss": cache[key]})
             if best is None or cache[key] < best[0]:
                 best = (cache[key], fac)
         f = best[1]
     if noise_fit and ("drive" in factors or "pzt" in factors):
         f = drive_steps(f, 1)
     return f
+
+
+def fit_steps(factors: Sequence[str] = DEFAULT_FACTORS, quick: bool = False) -> int:
+    """How many simulations :func:`fit_session` runs for ``factors`` (its ``on_step``
+    calls; the resonance search stops early on a log without a usable frequency band)."""
+    n = len(RESONANCE_GRID[::2] if quick else RESONANCE_GRID) if "resonance" in factors else 0
+    drive = "drive" in factors or "pzt" in factors
+    if drive:
+        n += 2 if "resonance" in factors else 3
+    noise_fit = [k for k in ("noise", "burst") if k in factors]
+    if noise_fit:
+        per_round = (3,) if quick else (5, 3)
+        points = [m ** len(noise_fit) for m in per_round]
+        # Every round after the first holds the previous best at its centre (cached).
+        n += points[0] + sum(p - 1 for p in points[1:]) + (1 if drive else 0)
+    return n
 
 
 def _band_loss(sim: dict, real: dict, drive: float = 1.0,
@@ -846,7 +869,7 @@ def _band_loss(sim: dict, real: dict, drive: float = 1.0,
 
 
 def _fit_resonance(f: SessionFactors, stats: Callable[[SessionFactors], dict], real: dict,
-                   record: list, quick: bool) -> SessionFactors:
+                   note: Callable[[dict], None], quick: bool) -> SessionFactors:
     """The resonance factor and the drive level, jointly: a MAP search over
     :data:`RESONANCE_GRID` (absolute values) scored by :func:`_band_loss` plus the prior
     ``(ln r / RESONANCE_PRIOR)^2``.
@@ -865,7 +888,7 @@ def _fit_resonance(f: SessionFactors, stats: Callable[[SessionFactors], dict], r
         if not used:
             return f
         score = loss + (math.log(fac.resonance) / RESONANCE_PRIOR) ** 2
-        record.append({"step": "resonance", **fac.as_dict(), "loss": loss, "score": score})
+        note({"step": "resonance", **fac.as_dict(), "loss": loss, "score": score})
         if best is None or score < best[0]:
             best = (score, replace(fac, drive=float(np.clip(fac.drive * k,
                                                             *FACTOR_BOUNDS["drive"]))))
@@ -1179,14 +1202,21 @@ def session_summary(log: BenchLog, layout: Layout | None = None) -> dict:
                                       else float(np.median(log.radius_px)))}
 
 
+def usable_minutes(log: BenchLog, minutes: Sequence[float]) -> list[float]:
+    """The head lengths of ``minutes`` that leave a rest to check on (200+ rows)."""
+    return [m for m in minutes if m * 60 * log.fps < len(log) - 200]
+
+
 def minutes_needed(log: BenchLog, layout: Layout, shared: PhysicsConfig,
                    minutes: Sequence[float] = (1, 2, 3, 5),
                    factors: Sequence[str] = SHORT_LOG_FACTORS, seed: int = 0,
-                   rest_minutes: float | None = None, quick: bool = False) -> list[dict]:
+                   rest_minutes: float | None = None, quick: bool = False,
+                   on_step: Callable[[dict], None] | None = None) -> list[dict]:
     """How much data a session fit needs: for each N in ``minutes`` (shorter than the log),
     fit ``factors`` on the first N minutes and check on the rest (the same rest for every
-    N: the rows after the longest head, or after ``rest_minutes``)."""
-    usable = [m for m in minutes if m * 60 * log.fps < len(log) - 200]
+    N: the rows after the longest head, or after ``rest_minutes``). ``on_step`` as in
+    :func:`fit_session`, over all the fits."""
+    usable = usable_minutes(log, minutes)
     if not usable:
         return []
     _, rest = log.split(minutes=rest_minutes if rest_minutes is not None else max(usable))
@@ -1195,7 +1225,7 @@ def minutes_needed(log: BenchLog, layout: Layout, shared: PhysicsConfig,
     for m in usable:
         head, _ = log.split(minutes=m)
         f = fit_session(head, layout, shared, factors, seed, quick=quick,
-                        repeats=1 if quick else None)
+                        repeats=1 if quick else None, on_step=on_step)
         _, _, err = evaluate(rest, layout, f.apply(shared), seed + 1, real_rest)
         out.append({"minutes": m, "head_rows": len(head), "rest_rows": len(rest),
                     "factors": f.as_dict(),
@@ -1348,8 +1378,16 @@ def calibrate_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _step_text(entry: dict) -> str:
+    """A fit step for the progress bar: what was searched and where."""
+    return (f"{entry['step']}: drive {entry['drive']:.2f}, resonance {entry['resonance']:.2f}, "
+            f"noise {entry['noise']:.2f}")
+
+
 def calibrate_main(argv: list[str] | None = None) -> int:
     """Run ``microdreamer calibrate``; returns the exit status (0 ok, 2 bad input)."""
+    from .progress import StepProgress
+
     args = calibrate_parser().parse_args(argv)
 
     def fail(msg: str) -> int:
@@ -1386,8 +1424,9 @@ def calibrate_main(argv: list[str] | None = None) -> int:
           f"{layout.um_per_px} um/px")
     print(f"fitting session factors {', '.join(factors)} ...", flush=True)
     reps = 1 if args.quick else None
-    f = fit_session(log, layout, base, factors, args.seed, real=real, quick=args.quick,
-                    repeats=reps)
+    with StepProgress(fit_steps(factors, args.quick), "fit") as bar:
+        f = fit_session(log, layout, base, factors, args.seed, real=real, quick=args.quick,
+                        repeats=reps, on_step=lambda e: bar.advance(_step_text(e)))
     fitted = _round_cfg(f.apply(base))
     _, sim, err = evaluate(log, layout, fitted, args.seed + 1, real)
     _, sim0, err0 = evaluate(log, layout, base, args.seed + 1, real)
@@ -1403,8 +1442,11 @@ def calibrate_main(argv: list[str] | None = None) -> int:
     # A few minutes of log set only the short-log factors (see SHORT_LOG_FACTORS).
     head_factors = tuple(x for x in factors if x in SHORT_LOG_FACTORS) or factors
     if minutes and len(logs) == 1:
-        needed = minutes_needed(log, layout, base, minutes, head_factors, args.seed,
-                                quick=args.quick)
+        fits = len(usable_minutes(log, minutes))
+        with StepProgress(fits * fit_steps(head_factors, args.quick), "how much data") as bar:
+            needed = minutes_needed(log, layout, base, minutes, head_factors, args.seed,
+                                    quick=args.quick,
+                                    on_step=lambda e: bar.advance(_step_text(e)))
     elif minutes:
         print("(how-much-data check skipped: it needs a single log)")
     if needed:

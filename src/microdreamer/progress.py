@@ -106,29 +106,44 @@ class TrainProgress:
         self.tick(trainer)
 
 
-class EpisodeProgress:
-    """A bar over evaluation episodes (``eval``, ``bench run``)."""
+class StepProgress:
+    """A bar over a known number of work items (evaluation episodes, the simulations of a
+    calibration fit); it disappears when done, so the command's own report follows."""
 
-    def __init__(self, total: int, label: str = "eval", console: Console | None = None) -> None:
+    def __init__(self, total: int, label: str, console: Console | None = None) -> None:
         self._bar = Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(),
                              TextColumn("{task.fields[info]}"), console=console or Console(),
                              transient=True)
         self._task = self._bar.add_task(label, total=total, info="")
-        self._successes = 0
 
-    def __enter__(self) -> EpisodeProgress:
+    def __enter__(self) -> StepProgress:
         self._bar.start()
         return self
 
     def __exit__(self, *exc: Any) -> None:
         self._bar.stop()
 
+    @property
+    def completed(self) -> int:
+        """Items done so far."""
+        return int(self._bar.tasks[0].completed)
+
+    def advance(self, info: str = "") -> None:
+        """One item done; ``info`` replaces the text beside the bar."""
+        self._bar.update(self._task, advance=1, info=info)
+
+
+class EpisodeProgress(StepProgress):
+    """A bar over evaluation episodes (``eval``, ``bench run``) with the success so far."""
+
+    def __init__(self, total: int, label: str = "eval", console: Console | None = None) -> None:
+        super().__init__(total, label, console)
+        self._successes = 0
+
     def episode_done(self, success: bool) -> None:
         """Advance by one episode."""
         self._successes += int(success)
-        done = self._bar.tasks[0].completed + 1
-        self._bar.update(self._task, completed=done,
-                         info=f"success {self._successes / done:.2f}")
+        self.advance(f"success {self._successes / (self.completed + 1):.2f}")
 
 
 def _minutes(seconds: float) -> str:

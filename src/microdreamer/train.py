@@ -35,6 +35,7 @@ import torch
 
 from .agent import Agent, AgentConfig
 from .agent.presets import ALIASES, PRESETS
+from .agent.runtime import ThreadGovernor
 from .replay import Replay
 from .runs import CheckpointError, RunDir, plot_curves, write_gif
 
@@ -66,6 +67,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     threads: int = 2
+    adapt_threads: bool = True                      # one thread while the cores are shared
     run_dir: str = "runs/default"
     seed_replay: str | None = None                  # pre-fill from another run's replay
     init_checkpoint: str | None = None              # fine-tune from another run's weights
@@ -147,6 +149,7 @@ _FIELD_RULES: dict[str, tuple[str, float | None, str]] = {
     "seed": ("int", 0, "seed=0"),
     "device": ("str", None, "device=auto"),
     "threads": ("int", 1, "threads=2"),
+    "adapt_threads": ("bool", None, "adapt_threads=false"),
     "run_dir": ("str", None, "run_dir=runs/maze"),
     "seed_replay": ("str?", None, "seed_replay=runs/other/replay"),
     "init_checkpoint": ("str?", None, "init_checkpoint=runs/sim/checkpoints/best.pt"),
@@ -166,6 +169,10 @@ def _checked(name: str, value: Any, kind: str, low: float | None, example: str) 
     if value is None and optional:
         return None
     shown = repr(value) if isinstance(value, str) else str(value)
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name}={shown} is not true or false (e.g. {example})")
+        return value
     if kind in ("str", "dict"):
         want = str if kind == "str" else dict
         if isinstance(value, Path) and kind == "str":
@@ -444,6 +451,10 @@ class Trainer:
         self.env_seconds, self.env_steps_timed = 0.0, 0
         self.update_seconds, self.updates_timed = 0.0, 0
         self._warmup_updates = WARMUP_UPDATES
+        # On CPU, drop to one thread while another process shares the cores (see
+        # ThreadGovernor: two spinning OpenMP threads then run an update ~10x slower).
+        self.governor = (ThreadGovernor(cfg.threads)
+                         if cfg.adapt_threads and self.device.type == "cpu" else None)
         self.best_success = -1.0
         self.history: list[dict[str, float]] = []
         self.started = time.time()
@@ -517,8 +528,11 @@ class Trainer:
         if self._warmup_updates:
             self._warmup_updates -= 1
         else:
-            self.update_seconds += time.perf_counter() - t0
+            seconds = time.perf_counter() - t0
+            self.update_seconds += seconds
             self.updates_timed += 1
+            if self.governor is not None:
+                self.governor.observe(seconds)
         return metrics
 
     def updates_due(self, new_env_steps: int) -> float:
@@ -587,6 +601,10 @@ class Trainer:
         record.update({"updates": self.updates, "steps_per_s": rate,
                        "train_ratio_achieved": self.achieved_ratio(),
                        "episodes": self.episodes})
+        if self.updates_timed:
+            record["s_per_update"] = self.update_seconds / self.updates_timed
+        if self.governor is not None:
+            record["threads"] = self.governor.threads
         self.logger.log(self.env_steps, record)
         if progress is not None:
             getattr(progress, "log", progress)(self, record, rate)

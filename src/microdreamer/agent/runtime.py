@@ -48,3 +48,67 @@ def autocast_dtype(device_type: str) -> torch.dtype | None:
     if torch.is_autocast_enabled(device_type):
         return torch.get_autocast_dtype(device_type)
     return None
+
+
+class ThreadGovernor:
+    """One intra-op thread while another process shares the cores; all of them otherwise.
+
+    Why: OpenMP threads meet at a barrier after every parallel op, and libgomp's threads
+    spin there before they sleep. When another process holds one of two cores, each meeting
+    waits for a descheduled thread: on 2 cores beside one busy process a default-run update
+    took several seconds against ~0.6 s idle, and ~0.9 s on one thread, which waits for
+    nobody (``benchmarks/default_run_speed.py``). Passive waiting avoids the collapse too but
+    made idle updates ~30% slower. So the governor watches the update times (``observe``):
+
+    * at all threads, ``strikes`` updates in a row slower than ``slow_factor`` x the running
+      average mean the cores became shared: drop to one thread at once;
+    * every ``probe_every`` updates (the first time after ``first_probe``), one update runs
+      at the other thread count, which is kept if that update beat the running average
+      (a run that starts on shared cores, or whose cores became free again).
+    """
+
+    def __init__(self, threads: int, slow_factor: float = 2.0, strikes: int = 2,
+                 probe_every: int = 50, first_probe: int = 5) -> None:
+        self.full = max(1, int(threads))
+        self.slow_factor, self.strikes, self.probe_every = slow_factor, strikes, probe_every
+        self.threads = self.full
+        self.avg: float | None = None  # running average update time at self.threads
+        self.switches = 0  # how often the thread count changed
+        self._slow = 0
+        self._since_probe = probe_every - first_probe
+        self._probe_from: tuple[int, float | None] | None = None
+
+    def _set(self, n: int) -> None:
+        if n != self.threads:
+            torch.set_num_threads(n)
+            self.threads = n
+            self.switches += 1
+
+    def observe(self, seconds: float) -> None:
+        """Feed one update's wall time; may change ``torch``'s intra-op thread count."""
+        if self.full == 1:
+            return
+        if self._probe_from is not None:  # this update was a probe
+            back, avg = self._probe_from
+            self._probe_from = None
+            if avg is not None and seconds >= avg:
+                self._set(back)
+            else:
+                self.avg = seconds
+            return
+        if self.avg is None:
+            self.avg = seconds
+        elif self.threads == self.full and seconds > self.slow_factor * self.avg:
+            self._slow += 1
+            if self._slow >= self.strikes:  # the cores became shared
+                self._slow, self.avg, self._since_probe = 0, None, 0
+                self._set(1)
+                return
+        else:
+            self._slow = 0
+            self.avg = 0.8 * self.avg + 0.2 * seconds
+        self._since_probe += 1
+        if self._since_probe >= self.probe_every:
+            self._since_probe = 0
+            self._probe_from = (self.threads, self.avg)
+            self._set(1 if self.threads == self.full else self.full)

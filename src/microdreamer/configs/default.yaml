@@ -1,6 +1,6 @@
 # The default run of `microdreamer train` (and `make run`): the tiny DreamerV3 on a 2x2
-# maze with the calibrated bench physics, sized for a 2-core CPU (about 10-15 minutes;
-# it stops early once a greedy evaluation reaches 90% success).
+# maze with the calibrated bench physics, sized for a 2-core CPU (10-15 minutes without
+# AMX; it stops early once a greedy evaluation reaches 90% success).
 # The world model encodes and decodes the position vectors (agent_xy, target_xy), which
 # fix the state on a fixed layout and cost a quarter of an image model's update. The lab's
 # image-only agent on the same maze: configs/maze_image.yaml (90% at 16k env steps).
@@ -26,9 +26,15 @@ agent:
   warmup: 0
 num_envs: 8
 total_steps: 16000
-train_ratio: 128
+# Batch 16 x 16 at ratio 64: the same updates per env step as 16 x 32 at ratio 128, which
+# the run learned with too (90% at 10,000 env steps either way), at ~0.6 instead of ~0.9-1.0
+# s per update on a 2-core CPU without AMX (benchmarks/default_run_speed.py): the episodes
+# are 60 steps, and the imagination from every replayed state is most of an update.
+batch_length: 16
+train_ratio: 64
 prefill: 4000
-eval_every: 2000
+# Evaluated every 1,000 env steps (5 s each) so the run stops soon after it reaches 90%.
+eval_every: 1000
 eval_episodes: 20
 log_every: 1000
 checkpoint_every: 2000
