@@ -191,6 +191,32 @@ def test_segment_noise_image_has_no_channel_structure(tmp_path, capsys):
     _clean_error(capsys, "no channel structure found")
 
 
+def test_segment_two_chips_writes_the_candidates_preview_and_no_layout(tmp_path, capsys):
+    """A full frame with two equal chips: the rule stops, the preview shows the numbered
+    candidates, no layout is written; the suggested --point then works."""
+    from microdreamer.microscope import full_frame
+
+    two_chips = full_frame([layouts.racetrack(), layouts.racetrack()], below=False, seed=0)
+    photo, out, prev = tmp_path / "frame.png", tmp_path / "layout.npz", tmp_path / "prev.png"
+    cv2.imwrite(str(photo), two_chips.image)
+    assert segment_main([str(photo), "-o", str(out), "--preview", str(prev)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err
+    assert "#1" in err and "#2" in err and "--point" in err and str(prev) in err
+    assert not out.exists()
+    preview = cv2.imread(str(prev))
+    assert preview.shape == (1080, 1920, 3)
+    assert (np.abs(preview.astype(int) - cv2.imread(str(photo)).astype(int)).sum(axis=2)
+            > 60).sum() > 1000  # the candidates are drawn
+    # Without --preview: nothing is written, the error says how to see them.
+    assert segment_main([str(photo), "-o", str(out)]) == 2
+    assert "--preview" in capsys.readouterr().err and not out.exists()
+    # Re-run as the error says, with candidate #1's point.
+    point = err.split("#1 ")[1].split("--point ")[1].split(";")[0]
+    assert segment_main([str(photo), "-o", str(out), "--point", point]) == 0
+    assert out.exists()
+
+
 def test_readme_segment_and_track_commands(tmp_path, monkeypatch, capsys):
     """The README's segment and track lines, as written, on a synthetic chip and video."""
     from pathlib import Path

@@ -10,6 +10,9 @@ ground truth the vision pipeline is scored against.
 It depends on the layout only (never on the physics), so vision tests and benchmarks
 can generate videos without the simulator: :func:`synthetic_video` moves the robot by a
 bounded random walk inside the channel, with abrupt jumps and occlusions on request.
+:func:`full_frame` draws a whole camera frame instead of one cropped to the chip: a
+vignetted round field of view in a dark surround, inlet/outlet ports, a dark-bordered
+rectangle below the chip (issue 14's frame).
 
 Coordinates: the layout mask is letterboxed into the frame with
 ``frame = (mask + 0.5) * scale + offset - 0.5``: pixel centres at integers in both, so
@@ -149,56 +152,18 @@ class MicroscopeRenderer:
 
     def _free_at_frame(self) -> np.ndarray:
         """Free-space truth at frame resolution (smooth boundary via linear resampling)."""
-        w, h = self.size
-        # Inverse map of every frame pixel centre into the mask, sampled bilinearly.
-        m = cv2.copyMakeBorder(self.layout.mask.astype(np.float32), 1, 1, 1, 1,
-                               cv2.BORDER_CONSTANT, value=0.0)
-        a = 1.0 / self.scale
-        mat = np.array([[a, 0, (-self.offset[0]) * a - 0.5 + 1 + 0.5 * a],
-                        [0, a, (-self.offset[1]) * a - 0.5 + 1 + 0.5 * a]], np.float64)
-        # warpAffine with WARP_INVERSE_MAP: dst(x, y) = src(mat @ (x, y, 1)).
-        f = cv2.warpAffine(m, mat, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                           borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-        return f > 0.5
+        return _resample_mask(self.layout.mask, self.scale, self.offset, self.size)
 
     def signed_distance(self) -> np.ndarray:
         """Signed distance (frame px) to the channel boundary, > 0 inside free space."""
-        inside = ndi.distance_transform_edt(self.free) - 0.5
-        outside = ndi.distance_transform_edt(~self.free) - 0.5
-        return np.where(self.free, inside, -outside).astype(np.float32)
+        return _signed_distance(self.free)
 
     # ------------------------------------------------------------------ static parts
     def _draw_chip(self) -> np.ndarray:
         s = self.style
-        d = self.signed_distance()
-        if s.walls == "outline":
-            img = np.where(self.free, s.field_level, s.wall_level).astype(np.float32)
-            sigma = max(s.line_px, 0.5) / 2.355  # FWHM -> sigma
-            line = np.exp(-0.5 * (d / sigma) ** 2)
-            img = img - (img - s.line_level) * line
-        else:
-            soft = 1.0 / (1.0 + np.exp(np.clip(-d / 0.6, -30, 30)))
-            img = s.wall_level + (s.field_level - s.wall_level) * soft
-            img = img.astype(np.float32)
+        img = _wall_image(self.free, self.signed_distance(), s)
         w, h = self.size
-        rng = self.rng
-        # Static debris: dark specks anywhere, a few thin fibres (as in the real photo).
-        for _ in range(s.n_debris):
-            x, y = rng.uniform(0, w), rng.uniform(0, h)
-            level = float(rng.uniform(90, 170))
-            if rng.uniform() < 0.15:
-                pts = [(x, y)]
-                ang = rng.uniform(0, 2 * math.pi)
-                for _ in range(int(rng.integers(3, 7))):
-                    ang += rng.normal(0, 0.4)
-                    x, y = x + 4 * math.cos(ang), y + 4 * math.sin(ang)
-                    pts.append((x, y))
-                cv2.polylines(img, [np.round(np.array(pts) * 16).astype(np.int32)], False,
-                              level, thickness=1, lineType=cv2.LINE_AA, shift=4)
-            else:
-                r = float(rng.uniform(0.6, 2.2))
-                cv2.circle(img, (int(x * 16), int(y * 16)), int(r * 16), level, -1,
-                           lineType=cv2.LINE_AA, shift=4)
+        _draw_debris(img, self.rng, s.n_debris)
         if s.crosshair:
             level = 0.7 * s.field_level
             cv2.line(img, (0, h // 2), (w - 1, h // 2), level, 1)
@@ -321,6 +286,62 @@ class MicroscopeRenderer:
                        s.robot_level + 55.0, 0.5, blend=True)
 
 
+def _resample_mask(mask: np.ndarray, scale: float, offset: np.ndarray,
+                   size: tuple[int, int]) -> np.ndarray:
+    """A layout mask placed at ``frame = (mask + 0.5) * scale + offset - 0.5`` in a frame
+    of ``size`` (w, h), sampled bilinearly (smooth boundary), as bool."""
+    w, h = size
+    # Inverse map of every frame pixel centre into the mask, sampled bilinearly.
+    m = cv2.copyMakeBorder(mask.astype(np.float32), 1, 1, 1, 1, cv2.BORDER_CONSTANT,
+                           value=0.0)
+    a = 1.0 / scale
+    mat = np.array([[a, 0, (-offset[0]) * a - 0.5 + 1 + 0.5 * a],
+                    [0, a, (-offset[1]) * a - 0.5 + 1 + 0.5 * a]], np.float64)
+    # warpAffine with WARP_INVERSE_MAP: dst(x, y) = src(mat @ (x, y, 1)).
+    f = cv2.warpAffine(m, mat, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    return f > 0.5
+
+
+def _signed_distance(free: np.ndarray) -> np.ndarray:
+    inside = ndi.distance_transform_edt(free) - 0.5
+    outside = ndi.distance_transform_edt(~free) - 0.5
+    return np.where(free, inside, -outside).astype(np.float32)
+
+
+def _wall_image(free: np.ndarray, d: np.ndarray, s: MicroscopeStyle) -> np.ndarray:
+    """Grey levels (float32) of channel and walls in ``s``'s look; ``d``: signed distance."""
+    if s.walls == "outline":
+        img = np.where(free, s.field_level, s.wall_level).astype(np.float32)
+        sigma = max(s.line_px, 0.5) / 2.355  # FWHM -> sigma
+        line = np.exp(-0.5 * (d / sigma) ** 2)
+        return img - (img - s.line_level) * line
+    soft = 1.0 / (1.0 + np.exp(np.clip(-d / 0.6, -30, 30)))
+    img = s.wall_level + (s.field_level - s.wall_level) * soft
+    return img.astype(np.float32)
+
+
+def _draw_debris(img: np.ndarray, rng: np.random.Generator, n: int) -> None:
+    """Static debris: dark specks anywhere, a few thin fibres (as in the real photo)."""
+    h, w = img.shape
+    for _ in range(n):
+        x, y = rng.uniform(0, w), rng.uniform(0, h)
+        level = float(rng.uniform(90, 170))
+        if rng.uniform() < 0.15:
+            pts = [(x, y)]
+            ang = rng.uniform(0, 2 * math.pi)
+            for _ in range(int(rng.integers(3, 7))):
+                ang += rng.normal(0, 0.4)
+                x, y = x + 4 * math.cos(ang), y + 4 * math.sin(ang)
+                pts.append((x, y))
+            cv2.polylines(img, [np.round(np.array(pts) * 16).astype(np.int32)], False,
+                          level, thickness=1, lineType=cv2.LINE_AA, shift=4)
+        else:
+            r = float(rng.uniform(0.6, 2.2))
+            cv2.circle(img, (int(x * 16), int(y * 16)), int(r * 16), level, -1,
+                       lineType=cv2.LINE_AA, shift=4)
+
+
 def _soft_disk(img: np.ndarray, cx: float, cy: float, r: float, level: float,
                soft: float, blend: bool = False) -> None:
     """Paint a disk of grey ``level`` with a logistic edge of width ``soft`` px."""
@@ -423,3 +444,140 @@ def synthetic_video(layout: Layout, spec: VideoSpec | None = None
 def with_levels(style: MicroscopeStyle, **kw) -> MicroscopeStyle:
     """A copy of ``style`` with fields replaced (noise, blur, illumination ...)."""
     return replace(style, **kw)
+
+
+# ====================================================================== full frames
+
+
+@dataclass
+class FullFrame:
+    """A whole camera frame around one or more chips, with ground truth.
+
+    Attributes:
+        image: uint8 (H, W) grey frame.
+        truth: bool (H, W), the chips' channels (the chip bodies, without the ports).
+        free: bool (H, W), all free channel space: ``truth`` plus the inlet/outlet ports.
+        fov: (cx, cy, r) of the circular field of view, frame px.
+        chips: (x, y, w, h) of each chip's box, frame px.
+        below: (x, y, w, h) of the dark-bordered rectangle below the chips, or None.
+        scales, offsets: per chip, ``frame = (mask + 0.5) * scale + offset - 0.5``.
+    """
+
+    image: np.ndarray
+    truth: np.ndarray
+    free: np.ndarray
+    fov: tuple[float, float, float]
+    chips: list[tuple[int, int, int, int]]
+    below: tuple[int, int, int, int] | None
+    scales: list[float]
+    offsets: list[np.ndarray]
+
+    def mask_to_frame(self, xy: np.ndarray, chip: int = 0) -> np.ndarray:
+        """Layout-mask px (..., 2) of chip ``chip`` to frame px."""
+        return (np.asarray(xy, np.float64) + 0.5) * self.scales[chip] + self.offsets[chip] - 0.5
+
+
+def full_frame(chips: Layout | Sequence[Layout], size: tuple[int, int] = (1920, 1080), *,
+               chip_px: float | None = None, fov_radius: float | None = None,
+               vignette: float = 0.45, ports: bool = True, port_frac: float = 0.4,
+               below: bool = True, style: MicroscopeStyle | None = None,
+               seed: int = 0) -> FullFrame:
+    """A full camera frame as the bench camera shows it, not cropped to the chip.
+
+    The eyepiece's circular field of view (radius ``fov_radius``, default 0.49 x the
+    frame height, so the circle fits the frame) is bright in the middle and falls off
+    toward its rim by ``vignette`` (relative; a quadratic fall-off), and is dark outside.
+    In it the chips are stacked top to bottom (each ``chip_px`` frame px along its longer
+    side), each with two inlet/outlet ports (``ports``): narrow channels
+    (``port_frac`` x the channel's width there) leaving its leftmost and rightmost channel
+    pixel horizontally and running out of the field of view. With ``below``, a
+    rectangle with a thick dark border (a glass edge or a second structure) lies under
+    the chips. Walls, outlines, debris, blur and noise follow ``style`` (outline style by
+    default); everything is seeded by ``seed``.
+    """
+    lays = [chips] if isinstance(chips, Layout) else list(chips)
+    if not lays:
+        raise ValueError("full_frame needs at least one layout")
+    s = style or MicroscopeStyle()
+    w, h = int(size[0]), int(size[1])
+    rng = np.random.default_rng(seed)
+    r = float(fov_radius) if fov_radius is not None else 0.49 * h
+    cx = w / 2 + rng.uniform(-0.02, 0.02) * r
+    cy = h / 2 + rng.uniform(-0.02, 0.02) * r
+    # Stack the chips (and the rectangle) in a column that fits the circle.
+    n = len(lays)
+    side = chip_px if chip_px is not None else (0.8 if n == 1 else 0.62) * r
+    gap = 0.08 * r
+    sizes = []
+    for lay in lays:
+        mh, mw = lay.mask.shape
+        scale = side / max(mh, mw)
+        sizes.append((scale, mw * scale, mh * scale))
+    rect_h = 0.55 * r if below else 0.0
+    total = sum(sz[2] for sz in sizes) + gap * (n - 1) + (gap + rect_h if below else 0.0)
+    y = cy - total / 2
+    scales, offsets, boxes = [], [], []
+    truth = np.zeros((h, w), bool)
+    for scale, cw, ch in sizes:
+        off = np.array([cx - cw / 2, y])
+        scales.append(scale)
+        offsets.append(off)
+        boxes.append((int(round(off[0])), int(round(off[1])), int(round(cw)),
+                      int(round(ch))))
+        y += ch + gap
+        truth |= _resample_mask(lays[len(scales) - 1].mask, scale, off, (w, h))
+    free = truth.copy()
+    if ports:
+        for lay, scale, off in zip(lays, scales, offsets, strict=True):
+            for p in _port_lines(lay, scale, off, port_frac, cx, r):
+                cv2.line(free.view(np.uint8), p[0], p[1], 1, p[2])
+    # OpenCV's exact distance transform: scipy's takes seconds at 1920x1080.
+    d = (cv2.distanceTransform(free.view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+         - cv2.distanceTransform((~free).view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE))
+    img = _wall_image(free, d - np.where(free, 0.5, -0.5).astype(np.float32), s)
+    rect = None
+    if below:
+        # As wide as fits inside the circle at its bottom edge, at most 1.3 chips wide.
+        y0, y1 = y, y + rect_h
+        half = math.sqrt(max(0.0, (0.93 * r) ** 2 - (y1 - cy) ** 2))
+        half = min(half, 0.65 * max(sz[1] for sz in sizes))
+        rect = (int(round(cx - half)), int(round(y0)), int(round(2 * half)),
+                int(round(rect_h)))
+        x0, ry0, rw, rh = rect
+        img[ry0:ry0 + rh, x0:x0 + rw] = 0.93 * s.field_level
+        t = max(4, int(round(0.012 * r)))
+        cv2.rectangle(img, (x0, ry0), (x0 + rw, ry0 + rh), 0.3 * s.field_level, t)
+    _draw_debris(img, rng, int(s.n_debris * w * h / (640 * 480)))
+    # Vignetted field of view: quadratic fall-off inside, a soft dark rim outside.
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    rho = np.sqrt((xs - cx) ** 2 + (ys - cy) ** 2) / r
+    tilt = 1.0 + s.illumination * 0.3 * ((xs - cx) / r) * rng.choice([-1.0, 1.0])
+    inside = 1.0 / (1.0 + np.exp(np.clip((rho - 1.0) * r / 3.0, -30, 30)))
+    gain = (1.0 - vignette * np.minimum(rho, 1.0) ** 2) * tilt
+    # Nothing shows beyond the rim (the field stop), only a faint dark level.
+    img = (img * gain * inside + 0.06 * s.field_level * (1.0 - inside)).astype(np.float32)
+    if s.blur_sigma > 0:
+        img = cv2.GaussianBlur(img, (0, 0), s.blur_sigma)
+    if s.noise_sigma > 0:
+        img += rng.normal(0.0, s.noise_sigma, img.shape).astype(np.float32)
+    image = np.clip(img, 0, 255).astype(np.uint8)
+    return FullFrame(image, truth, free, (cx, cy, r), boxes, rect, scales, offsets)
+
+
+def _port_lines(lay: Layout, scale: float, off: np.ndarray, frac: float, cx: float,
+                r: float) -> list[tuple[tuple[int, int], tuple[int, int], int]]:
+    """Inlet/outlet port channels as (start, end, thickness) lines in frame px: from the
+    channel's leftmost pixel leftward and from its rightmost pixel rightward, out of the
+    field of view (centre x ``cx``, radius ``r``), ``frac`` x the channel's local width."""
+    ys, xs = np.nonzero(lay.mask)
+    out = []
+    for col, end in ((xs.min(), -1), (xs.max(), 1)):
+        rows = ys[xs == col]
+        row = rows[np.argmin(np.abs(rows - np.median(rows)))]
+        width = 2.0 * float(lay.half_width[row, col])
+        px = (np.array([col, row], np.float64) + 0.5) * scale + off - 0.5
+        thick = max(3, int(round(frac * width * scale)))
+        x1 = cx + end * 1.05 * r  # a little beyond the rim: the port leaves the view
+        out.append(((int(round(px[0])), int(round(px[1]))), (int(round(x1)),
+                                                                int(round(px[1]))), thick))
+    return out

@@ -17,6 +17,8 @@ layout type and the processed-view renderer only, never on the simulator's physi
 from microdreamer.vision.detect import Detection, Detector, DetectorConfig
 from microdreamer.vision.pipeline import Calibration, Observation, Pipeline
 from microdreamer.vision.segment import (
+    AmbiguousChannelError,
+    ChannelCandidate,
     Segmentation,
     SegmentationError,
     iou,
@@ -27,7 +29,8 @@ from microdreamer.vision.segment import segment as segment_chip
 from microdreamer.vision.track import RobotTracker, Status, TrackResult, create_csrt
 
 __all__ = [
-    "Calibration", "Detection", "Detector", "DetectorConfig", "Observation", "Pipeline",
+    "AmbiguousChannelError", "Calibration", "ChannelCandidate", "Detection", "Detector",
+    "DetectorConfig", "Observation", "Pipeline",
     "RobotTracker", "Segmentation", "SegmentationError", "Status", "TrackResult",
     "create_csrt", "iou", "segment_chip", "segment_classical", "segment_sam",
 ]

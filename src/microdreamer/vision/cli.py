@@ -10,8 +10,12 @@ Also runnable as ``python -m microdreamer.vision.cli segment|track ...``.
 
 Exit status: 0 done; 2 bad input (a missing or unreadable photo, video or layout, a photo
 with no channel structure), with one ``error: ...`` line and nothing written; 1 ``track``
-found the robot in no frame. ``track`` writes ``--csv`` and ``--overlay`` only when it
-succeeds (through temp files), so an existing file is never emptied or half-written.
+found the robot in no frame. When ``segment`` without ``--point`` finds several regions
+that could equally be the channel (a full camera frame, two chips), it exits 2 with one
+``error:`` line listing them and how to pick one with ``--point``; only ``--preview`` is
+written then, with the candidates outlined and numbered. ``track`` writes ``--csv`` and
+``--overlay`` only when it succeeds (through temp files), so an existing file is never
+emptied or half-written.
 """
 
 from __future__ import annotations
@@ -67,7 +71,7 @@ def segment_parser() -> argparse.ArgumentParser:
 
 def segment_main(argv: list[str] | None = None) -> int:
     """Run ``segment``; returns the exit status (0 ok, 2 bad input)."""
-    from microdreamer.vision.segment import SegmentationError, segment
+    from microdreamer.vision.segment import AmbiguousChannelError, SegmentationError, segment
 
     args = segment_parser().parse_args(argv)
     path = Path(args.photo)
@@ -86,6 +90,17 @@ def segment_main(argv: list[str] | None = None) -> int:
         seg = segment(image, points=points, backend=args.backend,
                       checkpoint=args.checkpoint, **kw)
         layout = seg.to_layout(args.um_per_px, name=path.stem)
+    except AmbiguousChannelError as e:
+        # The user picks the channel from the preview: write it, but no layout.
+        if not args.preview:
+            return _fail(f"{e} (add --preview PATH to see the candidates numbered)")
+        try:
+            wrote = cv2.imwrite(args.preview, candidates_image(image, e.labels, e.candidates))
+        except cv2.error:  # an extension OpenCV cannot encode
+            wrote = False
+        if not wrote:
+            return _fail(f"{e} (could not write the preview {args.preview})")
+        return _fail(f"{e}; {args.preview} shows the candidates numbered")
     except (SegmentationError, ValueError) as e:
         return _fail(str(e))
     out = Path(args.output)
@@ -113,6 +128,34 @@ def preview_image(image: np.ndarray, mask: np.ndarray, points: np.ndarray | None
     for x, y in (points if points is not None else []):
         cv2.drawMarker(tint, (int(x), int(y)), (255, 0, 255), cv2.MARKER_CROSS, 12, 2)
     return tint
+
+
+_COLOURS = [(0, 0, 255), (255, 128, 0), (0, 200, 255), (255, 0, 255), (0, 255, 0),
+            (255, 255, 0)]  # BGR
+
+
+def candidates_image(image: np.ndarray, labels: np.ndarray, candidates: list) -> np.ndarray:
+    """The photo with each candidate region (``ChannelCandidate``s over ``labels``)
+    tinted, outlined and numbered #1, #2 ... at its suggested ``--point``."""
+    base = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    out = np.ascontiguousarray(base[..., :3]).copy()
+    h, w = out.shape[:2]
+    line = max(2, min(h, w) // 300)
+    font = max(0.6, min(h, w) / 500)
+    for i, c in enumerate(candidates, 1):
+        colour = _COLOURS[(i - 1) % len(_COLOURS)]
+        region = labels == c.label
+        out[region] = (0.7 * out[region] + 0.3 * np.array(colour)).astype(np.uint8)
+        contours, _ = cv2.findContours(region.astype(np.uint8), cv2.RETR_LIST,
+                                       cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(out, contours, -1, colour, line)
+        x, y = c.point
+        cv2.drawMarker(out, (x, y), colour, cv2.MARKER_CROSS, 6 * line, line)
+        # A dark halo under the number keeps it legible on a bright or dark field.
+        for col, extra in (((0, 0, 0), 2 * line), (colour, 0)):
+            cv2.putText(out, f"#{i}", (x + 3 * line, y - 3 * line), cv2.FONT_HERSHEY_SIMPLEX,
+                        font, col, line + extra, cv2.LINE_AA)
+    return out
 
 
 # ====================================================================== track

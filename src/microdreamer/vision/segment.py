@@ -23,19 +23,31 @@ Two backends return the same :class:`Segmentation`:
      with almost no barrier pixels, e.g. sensor noise, has no channel structure: an
      error says so, as it does when the channel would cover the whole image);
   6. choose which regions are channel: those containing the point prompts, or, with no
-     prompt, **the largest enclosed region**: one that meets the image border along
-     less than ``port_frac`` (10%) of the border's length (the outside of a chip meets
-     the border widely, a channel at most through its narrow inlets); if no region is
-     enclosed, the largest one;
+     prompt, the no-prompt rule (:func:`_rule_region`). Candidates are the *enclosed*
+     regions: those meeting the field's edge along less than ``port_frac`` (10%) of its
+     length (the outside of a chip meets it widely, a channel at most through its narrow
+     inlets). The field's edge is the image border or, in a full camera frame, the rim
+     of the eyepiece's round field of view (a bright disk in a dark surround that
+     reaches the image border, :func:`_field_of_view`), so the field around the chip is
+     outside too. One candidate is the channel; none: the largest region. Of several,
+     each scores ``area x min(1, thinness / THIN)^2 x (1 + 0.5 x min(ports, 2))``:
+     thinness = area / r^2 with r the region's typical half-width (90th percentile of
+     its pixels' distance to the nearest wall, debris specks ignored), 40 (``THIN``)
+     and more for a network of narrow channels, 7-15 for a chamber, a glass edge or a
+     patch of the field; ports = its narrow contacts with the field's edge. The best
+     wins when it scores at least ``MARGIN`` (2) times the next; otherwise
+     :class:`AmbiguousChannelError` lists the close candidates (centroid, area, why, a
+     point inside each) and asks for a point prompt;
   7. barrier pixels go to their nearest region; near the half-way line between the
      channel and another region the outline's centre decides (a pixel is channel while
      the image brightens from it toward the channel), so an outline is split at its
      centre line; into a filled wall the channel grows up to the wall's half-contrast
      edge, elsewhere at most ``max_extend_px``. Debris inside the channel is filled
      (holes that hold no other region), and a morphological closing cleans the result;
-  8. inlet/outlet ports that run off the image edge and are narrower than half the
-     channel's widest width are cut off at their neck (the chip's body is the working
-     area, as in the lab's segmentation); a channel inside the frame is unchanged.
+  8. inlet/outlet ports that run off the field's edge (the image border or the field
+     of view's rim) and are narrower than half the channel's widest width are cut off at
+     their neck (the chip's body is the working area, as in the lab's segmentation); a
+     channel inside the field is unchanged.
 
 * ``sam``: Segment Anything (``pip install 'microdreamer[sam]'`` and a checkpoint
   file) with point prompts; without prompts the deepest point of the classical
@@ -364,13 +376,19 @@ def segment_classical(image: np.ndarray, points: np.ndarray | None = None, *,
             them are channel.
         line_px: widest outline expected, px.
         min_region_frac: regions smaller than this fraction of the image are debris.
-        port_frac: a region meeting the image border along less than this fraction of
+        port_frac: a region meeting the field's edge (the image border, or the rim of
+            the field of view in a full camera frame) along less than this fraction of
             its length counts as enclosed (the no-prompt rule).
         max_extend_px: how far the channel may grow into a thick wall beside it.
         closing_px: final morphological closing (the paper's cleaning step); 0 = none.
         crosshair: remove an eyepiece crosshair overlay.
-        cut_ports: cut off inlet/outlet ports that run off the image edge (see
+        cut_ports: cut off inlet/outlet ports that run off the field's edge (see
             :func:`_cut_ports`).
+
+    Raises:
+        SegmentationError: an image with no channel structure, a bad prompt;
+            :class:`AmbiguousChannelError` (a subclass) when, with no prompt, several
+            regions could be the channel: it lists them (``.candidates``).
     """
     gray = to_gray(image)
     h, w = gray.shape
@@ -383,8 +401,8 @@ def segment_classical(image: np.ndarray, points: np.ndarray | None = None, *,
     if barrier.mean() < MIN_BARRIER_FRAC:
         raise SegmentationError(_no_structure(f"wall or outline pixels: {barrier.mean():.3%} "
                                               "of the image"))
-    n, labels, stats, _ = cv2.connectedComponentsWithStats((~barrier).astype(np.uint8),
-                                                           connectivity=4)
+    n, labels, stats, centroids = cv2.connectedComponentsWithStats(
+        (~barrier).astype(np.uint8), connectivity=4)
     areas = stats[:, cv2.CC_STAT_AREA].copy()
     areas[0] = 0
     # Label 0 of connectedComponents is the barrier (its input was 0 there).
@@ -393,11 +411,15 @@ def segment_classical(image: np.ndarray, points: np.ndarray | None = None, *,
     if len(big) == 0:
         raise SegmentationError("no enclosed region found: the image may be out of focus "
                                 "or all wall; check the photo or use the SAM backend")
+    # The field's edge: the image border, or the rim of the eyepiece's field of view
+    # when the frame shows its dark surround (a full camera frame).
+    edge = _field_edge(_field_of_view(thick), 4 * line_px, (h, w))
     pts = _points(points, w, h)
     if len(pts):
         selected = _regions_at(pts, labels, set(big.tolist()))
     else:
-        selected = [_rule_region(labels, stats, big, port_frac)]
+        selected = [_rule_region(labels, stats, centroids, big, port_frac, barrier, edge,
+                                 line_px)]
     sel = np.isin(labels, selected)
     other = np.isin(labels, [b for b in big if b not in selected])
     # Every non-region pixel (outline, debris, tiny region) joins its nearest region;
@@ -420,7 +442,7 @@ def segment_classical(image: np.ndarray, points: np.ndarray | None = None, *,
                                 _ellipse(closing_px)) > 0
         mask &= ~other | sel
     if cut_ports:
-        mask = _cut_ports(mask, pts)
+        mask = _cut_ports(mask, pts, edge=edge)
     if mask.mean() > MAX_CHANNEL_FRAC:
         raise SegmentationError(_no_structure(f"the channel would be {mask.mean():.1%} of "
                                               "the image"))
@@ -464,14 +486,17 @@ def _reach(d_other: np.ndarray, walls: np.ndarray, max_extend_px: float,
     return reach
 
 
-def _cut_ports(mask: np.ndarray, pts: np.ndarray, frac: float = 0.5) -> np.ndarray:
-    """Cut off the inlet/outlet ports: channel parts that reach the image border and are
-    narrower than ``frac`` of the channel's widest width (they lie outside the opening
-    of the mask by a disk of radius ``frac`` x its maximal clearance). The chip's
-    working area is its body, as in the lab's own segmentation; a port holding a point
-    prompt is kept. A channel that does not reach the border is unchanged."""
-    h, w = mask.shape
-    if not (mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()):
+def _cut_ports(mask: np.ndarray, pts: np.ndarray, frac: float = 0.5,
+               edge: np.ndarray | None = None) -> np.ndarray:
+    """Cut off the inlet/outlet ports: channel parts that reach the field's edge (the
+    image border, or ``edge``: see :func:`_field_edge`) and are narrower than ``frac``
+    of the channel's widest width (they lie outside the opening of the mask by a disk
+    of radius ``frac`` x its maximal clearance). The chip's working area is its body, as
+    in the lab's own segmentation; a port holding a point prompt is kept. A channel that
+    does not reach the edge is unchanged."""
+    if edge is None:
+        edge = _field_edge(None, 0, mask.shape)
+    if not (mask & edge).any():
         return mask
     clear = ndi.distance_transform_edt(mask)
     r = frac * float(clear.max())
@@ -481,9 +506,8 @@ def _cut_ports(mask: np.ndarray, pts: np.ndarray, frac: float = 0.5) -> np.ndarr
     n, lab = cv2.connectedComponents((mask & ~body).astype(np.uint8), connectivity=8)
     if n <= 1:
         return mask
-    edge = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
     cut = np.zeros(n, bool)
-    cut[edge] = True
+    cut[np.unique(lab[edge])] = True
     cut[0] = False
     for x, y in pts:
         cut[lab[int(round(y)), int(round(x))]] = False
@@ -527,20 +551,197 @@ def _regions_at(pts: np.ndarray, labels: np.ndarray, big: set[int]) -> list[int]
     return out
 
 
-def _rule_region(labels: np.ndarray, stats: np.ndarray, big: np.ndarray,
-                 port_frac: float) -> int:
-    """The documented no-prompt rule: the largest *enclosed* region, where a region is
-    enclosed when it meets the image border along less than ``port_frac`` of the
-    border's length (its inlets/outlets are narrow; the outside of a chip meets the
-    border widely). If no region is enclosed, the largest region."""
-    h, w = labels.shape
-    edge = np.concatenate([labels[0], labels[-1], labels[1:-1, 0], labels[1:-1, -1]])
-    contact = np.bincount(edge, minlength=labels.max() + 1)
-    order = big[np.argsort(-stats[big, cv2.CC_STAT_AREA])]
-    for lab in order:
-        if contact[lab] < port_frac * len(edge):
-            return int(lab)
-    return int(order[0])
+# ---------------------------------------------------------------------- no-prompt rule
+
+#: A candidate at least this thin (area / r^2, r its half-width: see ChannelCandidate)
+#: is a channel network and counts its whole area; a more compact one (a chamber, a glass
+#: edge, a patch of the field: a square gives ~8.5, a disk ~6.7, a 2:1 rectangle ~15) is
+#: discounted by (thinness / THIN)^2. Measured: the chips' channels 44-175 (synthetic,
+#: 1920x1080 frames) and 61 (the lab's racetrack photo); the rectangle below the chip in
+#: the synthetic full frame 11, the racetrack's island 8-25.
+THIN = 40.0
+#: The no-prompt rule takes the best candidate only when it scores at least MARGIN times
+#: the next one; otherwise it stops with :class:`AmbiguousChannelError`.
+MARGIN = 2.0
+
+
+@dataclass(frozen=True)
+class ChannelCandidate:
+    """An enclosed region the no-prompt rule scored as a possible channel (image px).
+
+    Attributes:
+        label: its label in :attr:`Segmentation.labels` / :attr:`AmbiguousChannelError.labels`.
+        area: pixels.
+        centroid: (x, y) of its pixels (for a ring it lies in the hole).
+        point: (x, y) of its deepest pixel: a point prompt that selects it.
+        half_width: r, the 90th percentile of its pixels' distance to the nearest wall
+            (debris specks ignored): its typical half-width, robust to one wide spot.
+        thinness: area / r^2 (a disk ~6.7, a channel network 40 and more).
+        ports: narrow contacts with the field's edge (inlets/outlets).
+        score: area x min(1, thinness / THIN)^2 x (1 + 0.5 x min(ports, 2)).
+    """
+
+    label: int
+    area: int
+    centroid: tuple[float, float]
+    point: tuple[int, int]
+    half_width: float
+    thinness: float
+    ports: int
+    score: float
+
+    @property
+    def why(self) -> str:
+        """Why it is a candidate, in words."""
+        shape = "thin, channel-like" if self.thinness >= THIN else "compact"
+        ports = {0: "no port", 1: "1 port"}.get(self.ports, f"{self.ports} ports")
+        return f"{shape} (area/r^2 {self.thinness:.0f}, half-width {self.half_width:.0f} px), " \
+               f"{ports}"
+
+
+class AmbiguousChannelError(SegmentationError):
+    """Several regions could be the channel: the no-prompt rule stops and asks for a point.
+
+    Attributes:
+        candidates: the close candidates, best first.
+        labels: int (H, W) region labels the candidates refer to.
+    """
+
+    def __init__(self, candidates: list[ChannelCandidate], labels: np.ndarray) -> None:
+        self.candidates = candidates
+        self.labels = labels
+        listing = "; ".join(
+            f"#{i} centroid ({c.centroid[0]:.0f}, {c.centroid[1]:.0f}), {c.area} px, {c.why}, "
+            f"select it with --point {c.point[0]},{c.point[1]}"
+            for i, c in enumerate(candidates, 1))
+        super().__init__(f"{len(candidates)} regions could be the channel (scores within "
+                         f"{MARGIN:g}x of each other): {listing}. Give --point X,Y inside "
+                         "the channel")
+
+
+def _field_of_view(thick: np.ndarray, min_dark: float = 0.05,
+                   tol: float = 0.02) -> np.ndarray | None:
+    """The eyepiece's round field of view when the frame shows it, else None.
+
+    A full camera frame shows a bright disk (which the image border may clip) in a dark
+    surround: the thick dark area connected to the image border. What that area leaves
+    (its largest piece, holes filled) is the field of view when its rim is a circle: a
+    circle fitted to the rim (its outline off the image border, at least half the
+    circumference) stays within ``tol`` x radius of it (median), and it fills 90% of the
+    disk within the image. A filled-wall chip's walls reach the border too, but what
+    they leave (a channel network, a maze's square) has no round rim.
+    """
+    if thick.mean() < min_dark:
+        return None
+    h, w = thick.shape
+    n, lab = cv2.connectedComponents(thick.astype(np.uint8), connectivity=8)
+    border = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    dark = np.isin(lab, border[border > 0])
+    if dark.mean() < min_dark:
+        return None
+    contours, _ = cv2.findContours((~dark).astype(np.uint8), cv2.RETR_EXTERNAL,
+                                   cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return None
+    c = max(contours, key=cv2.contourArea)
+    p = c[:, 0, :].astype(np.float64)
+    rim = p[(p[:, 0] > 1) & (p[:, 1] > 1) & (p[:, 0] < w - 2) & (p[:, 1] < h - 2)]
+    if len(rim) < 50:
+        return None
+    # Algebraic circle fit: x^2 + y^2 + D x + E y + F = 0.
+    a = np.stack([rim[:, 0], rim[:, 1], np.ones(len(rim))], axis=1)
+    (d, e, f), *_ = np.linalg.lstsq(a, -(rim ** 2).sum(axis=1), rcond=None)
+    cx, cy = -d / 2, -e / 2
+    r2 = cx * cx + cy * cy - f
+    if r2 <= 0:
+        return None
+    r = float(np.sqrt(r2))
+    off = np.abs(np.hypot(rim[:, 0] - cx, rim[:, 1] - cy) - r)
+    if len(rim) < np.pi * r or np.median(off) > tol * r:
+        return None
+    inside = np.zeros((h, w), np.uint8)
+    cv2.drawContours(inside, [c], -1, 1, -1)
+    disk = np.zeros_like(inside)
+    cv2.circle(disk, (int(round(cx)), int(round(cy))), int(round(r)), 1, -1)
+    if inside.sum() < 0.9 * disk.sum():
+        return None
+    return inside > 0
+
+
+def _field_edge(fov: np.ndarray | None, inset: float, shape: tuple[int, int]) -> np.ndarray:
+    """Bool (H, W) line of the field's edge: the image border, or, with a field of view
+    (:func:`_field_of_view`), its rim ``inset`` px inside (past the rim's own shading,
+    where the regions begin) and the image border where the field reaches it."""
+    edge = np.zeros(shape, bool)
+    edge[[0, -1], :] = True
+    edge[:, [0, -1]] = True
+    if fov is None:
+        return edge
+    inner = cv2.erode(fov.astype(np.uint8), _ellipse(2 * int(round(inset)) + 1),
+                      borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    core = cv2.erode(inner, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                     borderValue=0)
+    return ((inner > 0) & (core == 0)) | (edge & fov)
+
+
+def channel_candidates(labels: np.ndarray, stats: np.ndarray, centroids: np.ndarray,
+                       regions: list[int], barrier: np.ndarray, edge: np.ndarray,
+                       speck_px: float) -> list[ChannelCandidate]:
+    """Score ``regions`` as possible channels (see :class:`ChannelCandidate`), best first.
+
+    Barrier pieces spanning less than ``speck_px`` (debris) are ignored when measuring
+    the half-width: a speck inside a chamber must not make it look thin.
+    """
+    n, blab, bst, _ = cv2.connectedComponentsWithStats(barrier.astype(np.uint8),
+                                                       connectivity=8)
+    speck = np.maximum(bst[:, cv2.CC_STAT_WIDTH], bst[:, cv2.CC_STAT_HEIGHT]) < speck_px
+    speck[0] = False
+    walls = barrier & ~speck[blab]
+    clear = cv2.distanceTransform((~walls).astype(np.uint8), cv2.DIST_L2,
+                                  cv2.DIST_MASK_PRECISE)
+    out = []
+    for lab in regions:
+        x, y, bw, bh, area = (int(v) for v in stats[lab])
+        sl = (slice(y, y + bh), slice(x, x + bw))
+        region = labels[sl] == lab
+        d = np.where(region, clear[sl], -1.0)
+        r = max(float(np.percentile(d[region], 90)), 1.0)
+        thin = area / r ** 2
+        ports = cv2.connectedComponents((edge[sl] & region).astype(np.uint8),
+                                        connectivity=8)[0] - 1
+        iy, ix = np.unravel_index(int(np.argmax(d)), d.shape)
+        score = area * min(1.0, thin / THIN) ** 2 * (1.0 + 0.5 * min(ports, 2))
+        out.append(ChannelCandidate(int(lab), area, (float(centroids[lab][0]),
+                                                     float(centroids[lab][1])),
+                                    (x + int(ix), y + int(iy)), r, thin, int(ports), score))
+    return sorted(out, key=lambda c: -c.score)
+
+
+def _rule_region(labels: np.ndarray, stats: np.ndarray, centroids: np.ndarray,
+                 big: np.ndarray, port_frac: float, barrier: np.ndarray, edge: np.ndarray,
+                 line_px: float) -> int:
+    """The documented no-prompt rule (see the module docstring, step 6).
+
+    Candidates are the *enclosed* regions: those meeting the field's edge (``edge``: the
+    image border or the field of view's rim) along less than ``port_frac`` of its length
+    (a chip's outside, or the field around a chip, meets it widely; a channel at most
+    through its narrow ports). One candidate is the channel; if none, the largest
+    region. Among several, the channel-like one wins (:func:`channel_candidates`: thin
+    networks over compact areas, ports as a bonus) when it scores ``MARGIN`` times the
+    next; otherwise :class:`AmbiguousChannelError` lists the close ones.
+    """
+    contact = np.bincount(labels[edge], minlength=len(stats))
+    enclosed = [int(b) for b in big if contact[b] < port_frac * edge.sum()]
+    if not enclosed:
+        return int(big[np.argmax(stats[big, cv2.CC_STAT_AREA])])
+    if len(enclosed) == 1:
+        return enclosed[0]
+    cands = channel_candidates(labels, stats, centroids, enclosed, barrier, edge,
+                               6 * line_px)
+    close = [c for c in cands if c.score * MARGIN >= cands[0].score]
+    if len(close) > 1:
+        raise AmbiguousChannelError(close, labels)
+    return cands[0].label
 
 
 # ====================================================================== SAM
