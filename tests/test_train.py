@@ -197,3 +197,11 @@ def test_thread_governor_with_one_thread_does_nothing():
     for s in (0.5, 5.0, 5.0, 5.0):
         gov.observe(s)
     assert gov.threads == 1 and gov.switches == 0
+
+
+def test_adapt_threads_must_be_a_bool():
+    from microdreamer.train import ConfigError, TrainConfig
+
+    assert TrainConfig(adapt_threads=False).adapt_threads is False
+    with pytest.raises(ConfigError, match="adapt_threads='yes' is not true or false"):
+        TrainConfig(adapt_threads="yes")
