@@ -184,6 +184,7 @@ BAD = [
     (["total_steps=abc"], "total_steps='abc' is not an integer"),
     (["num_envs=0"], "num_envs=0 must be >= 1"),
     (["train_ratio=-5"], "train_ratio=-5 must be > 0"),
+    (["adapt_threads=maybe"], "adapt_threads='maybe' is not true or false"),
     (["NoSuchEnv-v0"], "env 'NoSuchEnv-v0' is not a registered environment id"),
     (["preset=huge"], "preset='huge' is not an agent size"),
     (["total_step=100"], "unknown train config key(s) ['total_step']: did you mean "
