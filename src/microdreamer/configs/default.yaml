@@ -1,5 +1,5 @@
 # The default run of `microdreamer train` (and `make run`): the tiny DreamerV3 on a 2x2
-# maze with the calibrated bench physics, sized for a 2-core CPU (10-15 minutes without
+# maze with the calibrated bench physics, sized for a 2-core CPU (about 15 minutes without
 # AMX; it stops early once a greedy evaluation reaches 90% success).
 # The world model encodes and decodes the position vectors (agent_xy, target_xy), which
 # fix the state on a fixed layout and cost a quarter of an image model's update. The lab's
