@@ -316,7 +316,7 @@ def _learn(ray: Any, trainer: Trainer, fleet: _Fleet, progress: Any | None, sync
     waits = {"actor_wait_s": 0.0, "learner_pause_s": 0.0}
     metrics: dict[str, float] = {}
     tick = getattr(progress, "tick", None)
-    t0, steps0, last_log = time.time(), trainer.env_steps, trainer.env_steps
+    trainer.start_rate_clock()
 
     def issue(a: int) -> None:
         nonlocal pending
@@ -416,13 +416,8 @@ def _learn(ray: Any, trainer: Trainer, fleet: _Fleet, progress: Any | None, sync
             else:
                 time.sleep(poll_s)
             waits["learner_pause_s"] += time.perf_counter() - t
-        if trainer.env_steps - last_log >= cfg.log_every:
-            last_log = trainer.env_steps
-            rate = (trainer.env_steps - steps0) / max(time.time() - t0, 1e-9)
-            trainer.log_progress({**metrics, **waits, "ratio_target": controller.target},
-                                 rate, progress)
-        trainer.maybe_checkpoint()
-        result = trainer.maybe_evaluate()
+        result = trainer.periodic({**metrics, **waits, "ratio_target": controller.target},
+                                  progress)
         if result is not None:
             controller.update(result["eval/success_rate"])
     now = time.perf_counter()

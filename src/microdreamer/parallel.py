@@ -97,8 +97,7 @@ def run_parallel(trainer: Any, progress: Any | None = None, sync_every: int = 10
             stop.set()
 
     thread = threading.Thread(target=actor_loop, name="microdreamer-actor", daemon=True)
-    t0, steps0 = time.time(), trainer.env_steps
-    last_log = trainer.env_steps
+    trainer.start_rate_clock()
     metrics: dict[str, float] = {}
     tick = getattr(progress, "tick", None)
     thread.start()
@@ -117,14 +116,8 @@ def run_parallel(trainer: Any, progress: Any | None = None, sync_every: int = 10
                 metrics = trainer.train_step()
                 if trainer.updates % sync_every == 0:
                     publish()
-            if trainer.env_steps - last_log >= cfg.log_every:
-                last_log = trainer.env_steps
-                rate = (trainer.env_steps - steps0) / max(time.time() - t0, 1e-9)
-                trainer.log_progress({**metrics, **waits, "ratio_target": controller.target},
-                                     rate, progress)
-            trainer.maybe_checkpoint()
-            with weights_lock:
-                result = trainer.maybe_evaluate()
+            result = trainer.periodic({**metrics, **waits, "ratio_target": controller.target},
+                                      progress, eval_lock=weights_lock)
             if result is not None:
                 controller.update(result["eval/success_rate"])
     finally:

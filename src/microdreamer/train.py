@@ -609,6 +609,25 @@ class Trainer:
         if progress is not None:
             getattr(progress, "log", progress)(self, record, rate)
 
+    def start_rate_clock(self) -> None:
+        """Start the env-step rate of the log lines (and their every-``log_every`` count) here."""
+        self._rate_from = (time.time(), self.env_steps)
+        self._last_log = self.env_steps
+
+    def periodic(self, metrics: dict[str, float], progress: Any | None = None,
+                 eval_lock: Any | None = None) -> dict[str, float] | None:
+        """The training loops' periodic work, in order: the log line every ``log_every`` env
+        steps (with ``metrics``, the last update's), a checkpoint when due, an evaluation
+        when due (holding ``eval_lock`` if given); returns the evaluation's result."""
+        if self.env_steps - self._last_log >= self.cfg.log_every:
+            self._last_log = self.env_steps
+            t0, steps0 = self._rate_from
+            rate = (self.env_steps - steps0) / max(time.time() - t0, 1e-9)
+            self.log_progress(metrics, rate, progress)
+        self.maybe_checkpoint()
+        with eval_lock if eval_lock is not None else contextlib.nullcontext():
+            return self.maybe_evaluate()
+
     def finish(self) -> dict[str, Any]:
         """Final evaluation (unless one just ran), checkpoint, summary."""
         if not self.history or self.history[-1]["step"] != self.env_steps:
@@ -624,7 +643,7 @@ class Trainer:
         self.collector = Collector(self, self.policy_fn(self.agent))
         owed = 0.0
         metrics: dict[str, float] = {}
-        t0, steps0, last_log = time.time(), self.env_steps, self.env_steps
+        self.start_rate_clock()
         tick = getattr(progress, "tick", None)
         while self.env_steps < cfg.total_steps and not self.reached_target():
             n = self.collector.step()
@@ -635,12 +654,7 @@ class Trainer:
                 while owed >= 1.0:
                     metrics = self.train_step()
                     owed -= 1.0
-            if self.env_steps - last_log >= cfg.log_every:
-                last_log = self.env_steps
-                rate = (self.env_steps - steps0) / max(time.time() - t0, 1e-9)
-                self.log_progress(metrics, rate, progress)
-            self.maybe_checkpoint()
-            self.maybe_evaluate()
+            self.periodic(metrics, progress)
         self.collector.close()
         return self.finish()
 
