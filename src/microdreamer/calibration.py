@@ -102,6 +102,9 @@ DEFAULT_FACTORS = ("drive", "resonance", "noise", "pzt")
 # without).
 SHORT_LOG_FACTORS = ("drive", "resonance")
 RESONANCE_GRID = (0.5, 0.56, 0.62, 0.69, 0.77, 0.86, 0.93, 1.0, 1.08, 1.17, 1.29, 1.42, 1.57)
+#: noise/burst search of fit_session: multipliers per round (each round's centre is 1)
+NOISE_GRIDS = ((0.5, 0.71, 1.0, 1.41, 2.0), (0.84, 1.0, 1.19))
+NOISE_GRIDS_QUICK = ((0.5, 1.0, 2.0),)
 BAND_MIN_FRAMES = 150         # a frequency band enters the resonance fit with this many frames
 BAND_FRAMES_PER_SAMPLE = 8    # frames per independent sample (one command is held ~8 frames)
 RESONANCE_PRIOR = 0.3         # prior spread (log) of the bubble size between sessions
@@ -803,7 +806,7 @@ def fit_session(log: BenchLog, layout: Layout, shared: PhysicsConfig,
         f = drive_steps(f, 2 if "resonance" in factors else 3)
     noise_fit = [n for n in ("noise", "burst") if n in factors]
     cache: dict = {}
-    grids = ((0.5, 1.0, 2.0),) if quick else ((0.5, 0.71, 1.0, 1.41, 2.0), (0.84, 1.0, 1.19))
+    grids = NOISE_GRIDS_QUICK if quick else NOISE_GRIDS
     for rnd, mults in enumerate(grids if noise_fit else ()):
         # A joint grid: noise and burst trade off (both set the share of still frames).
         best = None
@@ -832,8 +835,7 @@ def fit_steps(factors: Sequence[str] = DEFAULT_FACTORS, quick: bool = False) -> 
         n += 2 if "resonance" in factors else 3
     noise_fit = [k for k in ("noise", "burst") if k in factors]
     if noise_fit:
-        per_round = (3,) if quick else (5, 3)
-        points = [m ** len(noise_fit) for m in per_round]
+        points = [len(g) ** len(noise_fit) for g in (NOISE_GRIDS_QUICK if quick else NOISE_GRIDS)]
         # Every round after the first holds the previous best at its centre (cached).
         n += points[0] + sum(p - 1 for p in points[1:]) + (1 if drive else 0)
     return n
