@@ -106,7 +106,7 @@ def write_result(name: str, args: argparse.Namespace, headline: dict, detail: di
 
 
 def in_fresh_process(script: str, args: list[str], what: str,
-                     env: dict[str, str | None] | None = None) -> dict:
+                     env: dict[str, str | None] | None = None, timeout: float = 1800) -> dict:
     """Run ``script`` with ``args`` in a new Python process; return the JSON it prints on a
     ``RESULT `` line (a fresh process per timed configuration keeps earlier models' allocator
     and compile-cache state out of the figures). ``env``: variables to set (or, with the
@@ -118,7 +118,7 @@ def in_fresh_process(script: str, args: list[str], what: str,
         else:
             child[key] = value
     run = subprocess.run([sys.executable, str(Path(script).resolve()), *args],
-                         capture_output=True, text=True, timeout=1800, env=child)
+                         capture_output=True, text=True, timeout=timeout, env=child)
     for line in run.stdout.splitlines():
         if line.startswith("RESULT "):
             return json.loads(line[7:])

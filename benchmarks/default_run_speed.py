@@ -67,11 +67,13 @@ def child(config: str, policy: str, updates: int) -> dict:
     while trainer.env_steps < 1200:
         collector.step()
     env_s = trainer.env_seconds / trainer.env_steps_timed
-    for _ in range(3):
-        trainer.train_step()
+    # FLOPs first, within the trainer's untimed warm-up updates: the counted update is
+    # several times slower and, timed, would mislead the thread governor's average
     with FlopCounterMode(display=False) as counter:
         trainer.train_step()
     gflop = counter.get_total_flops() / 1e9
+    for _ in range(3):
+        trainer.train_step()
     times = []
     for _ in range(updates):
         t0 = time.perf_counter()

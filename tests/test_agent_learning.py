@@ -1,8 +1,10 @@
-"""Learning checks on tiny image tasks (one discrete, one continuous action space).
+"""Learning checks on tiny tasks: images with a discrete or a continuous action, and
+vector observations in two units under the same settings.
 
-Both tasks (written here; the agent never imports environments) show a 16x16 RGB image of a
+The tasks (written here; the agent never imports environments) show a 16x16 RGB image of a
 red block that starts in the middle of a horizontal track and a green goal marker at the
-left or the right end (random per episode). Reaching the goal end gives +1 and ends the
+left or the right end (random per episode), or the same as two vectors (``pos`` and
+``goal``, in units of ``scale``). Reaching the goal end gives +1 and ends the
 episode; the time limit is 10 steps. Any fixed action sequence succeeds in at most half of
 the episodes, so the stated threshold, a greedy success rate of at least 0.9 over 16
 evaluation episodes (8 goals left, 8 right), requires reading the image.
@@ -24,10 +26,14 @@ SIZE = 16
 
 
 class Track:
-    """Vectorised track task: position in [0, 1], goal at 0 or 1, 10-step limit."""
+    """Vectorised track task: position in [0, 1], goal at 0 or 1, 10-step limit.
 
-    def __init__(self, n: int, discrete: bool, seed: int = 0) -> None:
-        self.n, self.discrete = n, discrete
+    ``scale`` None shows an image; a number shows ``pos`` and ``goal`` times ``scale``.
+    """
+
+    def __init__(self, n: int, discrete: bool, seed: int = 0,
+                 scale: float | None = None) -> None:
+        self.n, self.discrete, self.scale = n, discrete, scale
         self.rng = np.random.default_rng(seed)
         self.pos = np.zeros(n)
         self.goal = np.zeros(n)
@@ -35,9 +41,13 @@ class Track:
         self.act_space = gym.spaces.Discrete(3) if discrete else gym.spaces.Box(
             -1.0, 1.0, (1,), np.float32)
         self.obs_space = gym.spaces.Dict(
-            {"image": gym.spaces.Box(0, 255, (SIZE, SIZE, 3), np.uint8)})
+            {"image": gym.spaces.Box(0, 255, (SIZE, SIZE, 3), np.uint8)} if scale is None
+            else {k: gym.spaces.Box(0.0, scale, (1,), np.float32) for k in ("pos", "goal")})
 
     def obs(self) -> dict[str, np.ndarray]:
+        if self.scale is not None:
+            return {"pos": (self.pos[:, None] * self.scale).astype(np.float32),
+                    "goal": (self.goal[:, None] * self.scale).astype(np.float32)}
         img = np.zeros((self.n, SIZE, SIZE, 3), np.uint8)
         img[..., 2] = 60
         col = np.round(self.pos * (SIZE - 4)).astype(int)
@@ -62,21 +72,22 @@ class Track:
 
 
 def run(discrete: bool, updates: int, seed: int = 0, eval_every: int = 200,
-        log_every: int = 0) -> tuple[float, float, int]:
+        log_every: int = 0, scale: float | None = None) -> tuple[float, float, int]:
     """Train with 1 update per env step (4 envs) until a greedy evaluation (every
     ``eval_every`` updates) reaches 0.9 or ``updates`` are done; return that success, the
     wall time and the env steps."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    env = Track(4, discrete, seed)
+    env = Track(4, discrete, seed, scale)
     cfg = AgentConfig.from_preset(
         "tiny", deter=128, hidden=64, units=64, cnn_depth=8, classes=8, stoch=8, blocks=4,
         lr=3e-4, warmup=0, mlp_layers=2, imag_horizon=10)
     agent = Agent(env.obs_space, env.act_space, cfg)
     n, tlen, bsz = env.n, 16, 16
     adim = () if discrete else (1,)
+    keys = list(env.obs_space.spaces)
     streams: dict[str, list] = {k: [] for k in
-                                ("image", "action", "reward", "is_first", "is_terminal")}
+                                (*keys, "action", "reward", "is_first", "is_terminal")}
     env.reset(np.ones(n, bool))
     first, done = np.ones(n, bool), np.zeros(n, bool)
     prev = np.zeros((n, *adim), np.int64 if discrete else np.float32)
@@ -84,7 +95,7 @@ def run(discrete: bool, updates: int, seed: int = 0, eval_every: int = 200,
     state, start, step, success = agent.initial_state(n), time.time(), 0, 0.0
     while agent.step < updates and success < 0.9:
         obs = env.obs()
-        for key, val in (("image", obs["image"]), ("action", prev), ("reward", rew),
+        for key, val in (*obs.items(), ("action", prev), ("reward", rew),
                          ("is_first", first), ("is_terminal", term)):
             streams[key].append(val.copy())
         action, state = agent.policy(obs, state, first)
@@ -97,7 +108,7 @@ def run(discrete: bool, updates: int, seed: int = 0, eval_every: int = 200,
         first, done = done.copy(), term | trunc
         done[first] = False
         step += n
-        length = len(streams["image"])
+        length = len(streams["action"])
         if length > tlen + 8:
             idx_t = rng.integers(0, length - tlen, bsz)
             idx_e = rng.integers(0, n, bsz)
@@ -105,16 +116,17 @@ def run(discrete: bool, updates: int, seed: int = 0, eval_every: int = 200,
                                   zip(idx_t, idx_e, strict=True)]) for k, v in streams.items()}
             metrics = agent.train(batch)
             if agent.step % eval_every == 0:
-                success = evaluate(agent, discrete)
+                success = evaluate(agent, discrete, scale)
             if log_every and agent.step % log_every == 0:
                 print(f"update {agent.step} steps {step} {time.time() - start:.0f}s "
-                      f"success {evaluate(agent, discrete):.2f} "
+                      f"success {evaluate(agent, discrete, scale):.2f} "
                       f"ret {metrics['imag_ret']:.3f} ent {metrics['actor_ent']:.2f}", flush=True)
     return success, time.time() - start, step
 
 
-def evaluate(agent: Agent, discrete: bool, episodes: int = 16) -> float:
-    env = Track(episodes, discrete, 99)
+def evaluate(agent: Agent, discrete: bool, scale: float | None = None,
+             episodes: int = 16) -> float:
+    env = Track(episodes, discrete, 99, scale)
     env.reset(np.ones(episodes, bool), np.arange(episodes) % 2)
     state, first = agent.initial_state(episodes), np.ones(episodes, bool)
     success, alive = np.zeros(episodes, bool), np.ones(episodes, bool)
@@ -140,4 +152,13 @@ def test_learns_continuous_track():
     # Measured on the dev CPU: 1.0 success at the 2,000-update evaluation (127 s).
     success, wall, steps = run(discrete=False, updates=3000)
     print(f"continuous: success {success:.2f} after {steps} env steps, {wall:.0f}s")
+    assert success >= 0.9
+
+
+@pytest.mark.parametrize("scale", [1.0, 1000.0])
+def test_learns_vector_track_in_any_unit(scale):
+    # The same settings learn the task whether positions are fractions or micrometres: the
+    # vector decoder's loss is measured in bins of each key's range (vector_scale="bounds").
+    success, wall, steps = run(discrete=True, updates=1500, scale=scale)
+    print(f"vector x{scale:g}: success {success:.2f} after {steps} env steps, {wall:.0f}s")
     assert success >= 0.9

@@ -96,6 +96,15 @@ def test_from_mask_layout_kwargs_reach_the_mask_loader(chip, tmp_path, capsys):
     env.close()
 
 
+def test_agent_numbers_in_exponent_form_are_numbers(tmp_path, capsys):
+    # YAML 1.1 reads 4e-5 (no decimal point) as text; the optimiser then failed mid-run
+    rc = main(["train", "agent.lr=4e-5", "agent.ac_lr=null", "--runs", str(tmp_path / "runs"),
+               "--dry-run"])
+    assert rc == 0
+    agent = _dry_run_config(capsys)["agent"]
+    assert agent["lr"] == 4e-5 and isinstance(agent["lr"], float) and agent["ac_lr"] is None
+
+
 @pytest.mark.parametrize("mask", ["missing", "black"])
 def test_from_mask_missing_or_black_mask_fails_before_any_folder(mask, tmp_path, capsys):
     path = tmp_path / "chip.png"
@@ -190,6 +199,9 @@ BAD = [
     (["total_step=100"], "unknown train config key(s) ['total_step']: did you mean "
                          "total_steps?"),
     (["agent.lrr=0.1"], "agent.lrr is not an agent setting (did you mean agent.lr?)"),
+    (["agent.lr=abc"], "agent.lr='abc' is not a number: e.g. agent.lr=4e-05"),
+    (["agent.fused_norm=maybe"], "agent.fused_norm='maybe' is not true or false"),
+    (["agent.vector_scale=minmax"], "vector_scale must be 'bounds' or 'symlog'"),
     (["env_kwargs.max_step=3"], "env_kwargs.max_step is not an option of "
                                 "microdreamer/Maze-v0 (did you mean env_kwargs.max_steps?)"),
     (["Racetrack-v0", "env_kwargs.layout_kwargs.cells=2"], "unexpected keyword argument "

@@ -164,6 +164,11 @@ def test_thread_governor_drops_to_one_thread_while_cores_are_shared():
         assert gov.threads == 1  # the probe of one thread ...
         gov.observe(0.9)  # ... is slower: back to full threads
         assert gov.threads == 2 and gov.switches == 6
+        for _ in range(6):
+            gov.observe(0.5)
+        assert gov.threads == 1  # the next probe ...
+        gov.observe(0.48)  # ... within noise of full threads: not kept
+        assert gov.threads == 2 and gov.switches == 8
     finally:
         torch.set_num_threads(before)
 

@@ -319,7 +319,7 @@ def _load_run(run: str, spaces: tuple | None = None):
                        "microdreamer train?")
     try:
         cfg = TrainConfig.from_dict(data["train"])
-        agent_cfg = AgentConfig(**data["agent"])
+        agent_cfg = AgentConfig.from_saved(data["agent"])
     except (ConfigError, TypeError, ValueError) as err:
         raise CLIError(f"{config}: {err}") from None
     ckpt_dir = folder / "checkpoints"

@@ -175,7 +175,9 @@ def diagnose(agent: Agent, env: gym.Env, episodes: int = 3, states: int = 8,
         model = [_imagined_return(agent, st, a, horizon, rollouts) for a in acts]
         real = [_real_return(agent, sim, st, a, horizon, rollouts) for a in acts]
         corr = None
-        if np.std(model) > 1e-8 and np.std(real) > 1e-8:
+        # a spread below 1e-6 reward units is float rounding (an untrained, zero-initialised
+        # reward head predicts ~1e-7), not a ranking of the actions
+        if np.std(model) > 1e-6 and np.std(real) > 1e-6:
             corr = float(np.corrcoef(model, real)[0, 1])
         per_state.append({"model": model, "real": real, "corr": corr,
                           "abs_error": float(np.mean(np.abs(np.subtract(model, real))))})

@@ -162,6 +162,11 @@ _FIELD_RULES: dict[str, tuple[str, float | None, str]] = {
 }
 
 
+#: the AgentConfig field types that `_checked` converts (YAML reads 4e-5 as text)
+_AGENT_KINDS = {"int": "int", "float": "float", "float | None": "float?", "bool": "bool",
+                "str": "str", "str | None": "str?"}
+
+
 def _checked(name: str, value: Any, kind: str, low: float | None, example: str) -> Any:
     """``value`` of field ``name`` as its type, or a ConfigError naming the field and the fix."""
     optional = kind.endswith("?")
@@ -260,6 +265,14 @@ def check_config(cfg: TrainConfig, resume: bool = False) -> AgentConfig:
             hint = f" (did you mean agent.{near[0]}?)" if near else ""
             raise ConfigError(f"agent.{key} is not an agent setting{hint}: the AgentConfig "
                               "fields are in microdreamer/agent/presets.py")
+    defaults = AgentConfig()
+    for field_ in dataclasses.fields(AgentConfig):
+        kind = _AGENT_KINDS.get(str(field_.type))
+        if kind and field_.name in cfg.agent:
+            default = getattr(defaults, field_.name)
+            example = f"agent.{field_.name}={'null' if default is None else default}"
+            cfg.agent[field_.name] = _checked(f"agent.{field_.name}", cfg.agent[field_.name],
+                                              kind, None, example)
     try:
         agent_cfg = AgentConfig.from_preset(cfg.preset, **cfg.agent)
     except (TypeError, ValueError) as err:

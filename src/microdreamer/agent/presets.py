@@ -81,6 +81,13 @@ class AgentConfig:
     cnn_mults: tuple[int, ...] = (2, 3, 4, 4)
     cnn_kernel: int = 4
     bins: int = 255
+    # How float-vector observations are scaled. "bounds" (default): each dimension is
+    # mapped to [-1, 1] by its space's bounds (symlog where a bound is infinite) for the
+    # encoder, and decoded as a two-hot over ``bins`` in that range, so the loss counts
+    # bins, not units: a position in [0, 1] and the same position in pixels cost the same.
+    # "symlog": the reference's symlog inputs and symlog MSE, whose loss shrinks with the
+    # values (positions in [0, 1] needed loss_scales.rec=100).
+    vector_scale: str = "bounds"
     gru: str = "block"  # "block" (block GRU + RMSNorm) or "layernorm" (v1)
     norm: str = "rms"  # "rms" or "layer" for all MLP/CNN norms
     unimix: float = 0.01
@@ -159,11 +166,20 @@ class AgentConfig:
             values[key] = val
         return cls(**values)
 
+    @classmethod
+    def from_saved(cls, data: dict[str, Any]) -> AgentConfig:
+        """The config a run folder's config.yaml wrote (``to_dict``), including runs from
+        before a setting existed: those get the behaviour they were trained with."""
+        return cls(**{"vector_scale": "symlog", **data})
+
     def __post_init__(self) -> None:
         if self.gru == "block" and self.deter % self.blocks:
             raise ValueError(f"deter={self.deter} must be divisible by blocks={self.blocks}")
         if self.gru not in ("block", "layernorm"):
             raise ValueError(f"gru must be 'block' or 'layernorm', not {self.gru!r}")
+        if self.vector_scale not in ("bounds", "symlog"):
+            raise ValueError(f"vector_scale must be 'bounds' or 'symlog', not "
+                             f"{self.vector_scale!r}")
         if self.optimizer not in ("laprop", "adam"):
             raise ValueError(f"optimizer must be 'laprop' or 'adam', not {self.optimizer!r}")
         unknown = set(self.loss_scales) - set(_default_scales())

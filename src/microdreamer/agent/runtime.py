@@ -63,14 +63,19 @@ class ThreadGovernor:
     * at all threads, ``strikes`` updates in a row slower than ``slow_factor`` x the running
       average mean the cores became shared: drop to one thread at once;
     * every ``probe_every`` updates (the first time after ``first_probe``), one update runs
-      at the other thread count, which is kept if that update beat the running average
-      (a run that starts on shared cores, or whose cores became free again).
+      at the other thread count, which is kept if that update beat the running average by
+      ``keep_margin`` (a run that starts on shared cores, or whose cores became free
+      again: several times faster). The margin keeps an idle run from settling on one
+      thread because its young average still held the first, slower updates (a 2-core
+      AVX2 EPYC: one thread 0.41 s, two 0.32 s, and a probe at update 5 won by noise).
     """
 
     def __init__(self, threads: int, slow_factor: float = 2.0, strikes: int = 2,
-                 probe_every: int = 50, first_probe: int = 5) -> None:
+                 probe_every: int = 50, first_probe: int = 5, keep_margin: float = 0.9
+                 ) -> None:
         self.full = max(1, int(threads))
         self.slow_factor, self.strikes, self.probe_every = slow_factor, strikes, probe_every
+        self.keep_margin = keep_margin
         self.threads = self.full
         self.avg: float | None = None  # running average update time at self.threads
         self.switches = 0  # how often the thread count changed
@@ -91,7 +96,7 @@ class ThreadGovernor:
         if self._probe_from is not None:  # this update was a probe
             back, avg = self._probe_from
             self._probe_from = None
-            if avg is not None and seconds >= avg:
+            if avg is not None and seconds >= self.keep_margin * avg:
                 self._set(back)
             else:
                 self.avg = seconds

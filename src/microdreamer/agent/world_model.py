@@ -25,6 +25,7 @@ from .nets import (
     symexp,
     symlog,
     twohot_bins,
+    twohot_encode,
     twohot_loss,
     unimix_logits,
     unimix_probs,
@@ -64,8 +65,58 @@ def _route(obs_space: gym.spaces.Dict, keys: tuple[str, ...] | None, what: str
     return [k for k in images if k in keys], [k for k in vectors if k in keys]
 
 
+#: a finite bound beyond this is treated as no bound (spaces often say +-3.4e38 for "any")
+MAX_BOUND = 1e6
+#: the symlog range that the two-hot bins of an unbounded vector dimension cover
+SYMLOG_LIMIT = 20.0
+
+
+class VectorScale(nn.Module):
+    """Maps the vector keys' values to the model's units and back (``vector_scale``).
+
+    ``"bounds"``: a dimension with finite bounds goes to [-1, 1] by them; one without goes
+    through symlog (the reference's input transform, as for rewards). ``"symlog"``: every
+    dimension through symlog. :meth:`to_bins` further divides symlog dimensions by
+    :data:`SYMLOG_LIMIT`, so that one set of two-hot bins on [-1, 1] serves all dimensions.
+    """
+
+    def __init__(self, spaces: list[gym.spaces.Box], mode: str) -> None:
+        super().__init__()
+        low = np.concatenate([np.asarray(s.low, np.float64).ravel() for s in spaces])
+        high = np.concatenate([np.asarray(s.high, np.float64).ravel() for s in spaces])
+        bounded = (np.isfinite(low) & np.isfinite(high) & (np.abs(low) < MAX_BOUND)
+                   & (np.abs(high) < MAX_BOUND) & (mode == "bounds"))
+        span = np.where(bounded & (high > low), high - low, 1.0)
+        self.register_buffer("low", torch.as_tensor(np.where(bounded, low, 0.0),
+                                                    dtype=torch.float32), persistent=False)
+        self.register_buffer("span", torch.as_tensor(span, dtype=torch.float32),
+                             persistent=False)
+        self.register_buffer("bounded", torch.as_tensor(bounded), persistent=False)
+        limit = np.where(bounded, 1.0, SYMLOG_LIMIT)
+        self.register_buffer("limit", torch.as_tensor(limit, dtype=torch.float32),
+                             persistent=False)
+
+    def forward(self, vec: torch.Tensor) -> torch.Tensor:
+        """Raw values (..., D) -> model units: [-1, 1] where bounded, symlog elsewhere."""
+        scaled = 2.0 * (vec - self.low) / self.span - 1.0
+        return torch.where(self.bounded, scaled, symlog(vec))
+
+    def inverse(self, unit: torch.Tensor) -> torch.Tensor:
+        """Model units -> raw values (the inverse of :meth:`forward`)."""
+        return torch.where(self.bounded, self.low + (unit + 1.0) * 0.5 * self.span,
+                           symexp(unit))
+
+    def to_bins(self, vec: torch.Tensor) -> torch.Tensor:
+        """Raw values -> the two-hot range [-1, 1] (clamped there by the encoding)."""
+        return self(vec) / self.limit
+
+    def from_bins(self, z: torch.Tensor) -> torch.Tensor:
+        """Two-hot range -> raw values."""
+        return self.inverse(z * self.limit)
+
+
 class MultiEncoder(nn.Module):
-    """CNN over the (channel-concatenated) images + symlog MLP over the vectors."""
+    """CNN over the (channel-concatenated) images + MLP over the scaled vectors."""
 
     def __init__(self, obs_space: gym.spaces.Dict, cfg: AgentConfig) -> None:
         super().__init__()
@@ -84,6 +135,7 @@ class MultiEncoder(nn.Module):
             self.out_dim += self.cnn.out_dim
         if self.vec_keys:
             dim = sum(obs_space[k].shape[0] for k in self.vec_keys)
+            self.scale = VectorScale([obs_space[k] for k in self.vec_keys], cfg.vector_scale)
             self.mlp = MLP(dim, cfg.units, cfg.mlp_layers, norm=cfg.norm)
             self.out_dim += cfg.units
 
@@ -96,12 +148,17 @@ class MultiEncoder(nn.Module):
             outs.append(self.cnn(img))
         if self.mlp is not None:
             vec = torch.cat([obs[k].float() for k in self.vec_keys], -1)
-            outs.append(self.mlp(symlog(vec)))
+            outs.append(self.mlp(self.scale(vec)))
         return outs[0] if len(outs) == 1 else torch.cat(outs, -1)
 
 
 class MultiDecoder(nn.Module):
-    """Reconstructs images (MSE in [-0.5, 0.5] pixel units) and vectors (symlog MSE)."""
+    """Reconstructs images (MSE in [-0.5, 0.5] pixel units) and vectors.
+
+    Vectors: with ``vector_scale="bounds"`` a two-hot cross-entropy per dimension over
+    ``cfg.bins`` bins on its scaled range (:class:`VectorScale`), so a one-bin error costs
+    the same whatever the key's units; with ``"symlog"``, the reference's symlog MSE.
+    """
 
     def __init__(self, obs_space: gym.spaces.Dict, feat: int, cfg: AgentConfig) -> None:
         super().__init__()
@@ -114,8 +171,13 @@ class MultiDecoder(nn.Module):
                                    cfg.cnn_mults, cfg.cnn_kernel, cfg.norm, cfg.channels_last)
         if self.vec_keys:
             self.vec_dims = [obs_space[k].shape[0] for k in self.vec_keys]
-            self.mlp = MLP(feat, cfg.units, cfg.mlp_layers, out=sum(self.vec_dims),
+            self.twohot = cfg.vector_scale == "bounds"
+            self.scale = VectorScale([obs_space[k] for k in self.vec_keys], cfg.vector_scale)
+            per_dim = cfg.bins if self.twohot else 1
+            self.mlp = MLP(feat, cfg.units, cfg.mlp_layers, out=sum(self.vec_dims) * per_dim,
                            norm=cfg.norm)
+            self.register_buffer("bins", torch.linspace(-1.0, 1.0, cfg.bins),
+                                 persistent=False)
 
     def loss(self, feat: torch.Tensor, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """Summed reconstruction loss per sample: feat (N, F) -> (N,)."""
@@ -126,8 +188,13 @@ class MultiDecoder(nn.Module):
             total = total + image_mse(self.cnn(feat), img)
         if self.mlp is not None:
             pred = self.mlp(feat).float()
-            target = symlog(torch.cat([obs[k].float() for k in self.vec_keys], -1))
-            total = total + (pred - target).square().sum(-1)
+            vec = torch.cat([obs[k].float() for k in self.vec_keys], -1)
+            if self.twohot:
+                target = twohot_encode(self.scale.to_bins(vec), self.bins)
+                logp = torch.log_softmax(pred.view(*vec.shape, -1), -1)
+                total = total - (target * logp).sum((-1, -2))
+            else:
+                total = total + (pred - self.scale(vec)).square().sum(-1)
         return total
 
     def predict(self, feat: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -138,7 +205,12 @@ class MultiDecoder(nn.Module):
             for key, part in zip(self.img_keys, img.split(self.img_chans, -1), strict=False):
                 out[key] = part
         if self.mlp is not None:
-            vec = symexp(self.mlp(feat).float())
+            pred = self.mlp(feat).float()
+            if self.twohot:
+                probs = torch.softmax(pred.view(feat.shape[0], -1, self.bins.numel()), -1)
+                vec = self.scale.from_bins(probs @ self.bins)
+            else:
+                vec = self.scale.inverse(pred)
             for key, part in zip(self.vec_keys, vec.split(self.vec_dims, -1), strict=False):
                 out[key] = part
         return out

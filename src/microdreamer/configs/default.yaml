@@ -1,5 +1,5 @@
 # The default run of `microdreamer train` (and `make run`): the tiny DreamerV3 on a 2x2
-# maze with the calibrated bench physics, sized for a 2-core CPU (about 15 minutes without
+# maze with the calibrated bench physics, sized for a 2-core CPU (about 10-15 minutes without
 # AMX; it stops early once a greedy evaluation reaches 90% success).
 # The world model encodes and decodes the position vectors (agent_xy, target_xy), which
 # fix the state on a fixed layout and cost a quarter of an image model's update. The lab's
@@ -13,16 +13,12 @@ preset: tiny
 agent:
   encoder_keys: [agent_xy, target_xy]
   decoder_keys: [agent_xy, target_xy]
-  # Positions are fractions of the chip; a 1 px error is ~0.01, whose squared error is far
-  # below the KL terms, so at scale 1 the model drops the position detail that walls and
-  # rewards depend on. Scale 100 keeps it (only vectors are decoded here).
-  loss_scales: {rec: 100.0}
-  # DreamerV3's 4e-5 with 1000 warm-up updates is tuned for ~1M updates; this run has ~1k.
-  # The world model learns fast (1e-3) while the actor and critic move slowly (3e-5), so
-  # the policy keeps exploring until imagined rewards are right instead of committing to
-  # the model's early errors (wall pushing, then standing still).
+  # DreamerV3's 4e-5 with 1000 warm-up updates is tuned for ~1M updates; this run has ~1k
+  # (at 4e-5 it ended at 0.05 greedy success after 16k env steps). The vector decoder's
+  # two-hot loss (agent.vector_scale=bounds, the default) needs no loss scale and lets the
+  # actor and critic share the world model's rate (the symlog MSE needed rec=100 and a slow
+  # ac_lr=3e-5 so the policy did not commit to the model's early errors).
   lr: 1.0e-3
-  ac_lr: 3.0e-5
   warmup: 0
 num_envs: 8
 total_steps: 16000

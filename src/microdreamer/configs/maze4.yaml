@@ -10,6 +10,9 @@ preset: tiny
 agent:
   encoder_keys: [agent_xy, target_xy]
   decoder_keys: [agent_xy, target_xy]
+  # measured with the reference's symlog vector loss at scale 100 (before the default became
+  # vector_scale=bounds at scale 1); kept until re-measured on the new default
+  vector_scale: symlog
   loss_scales: {rec: 100.0}
   lr: 1.0e-3
   ac_lr: 3.0e-5

@@ -1,0 +1,154 @@
+"""One recipe for every task: the shipped agent settings, unchanged, on each task of a suite.
+
+A task is an environment (its id, its settings: layout, episode limit, action type, target
+scheme, chip map) and the observation the agent is given, with a step budget. Every task
+trains with the agent settings of ``configs/default.yaml``; nothing else is tuned per task.
+The evaluation schedule scales with the budget (16 evaluations). Each task runs in its own
+process (``--jobs`` at a time, the cores split between them).
+Headline: ``tasks_solved_with_defaults`` (greedy success >= 0.9 within the budget),
+``tasks``, and per task ``steps_to_90`` or the best success at the budget, beside the best
+per-task config found so far where there is one (``configs/maze4.yaml``: its own run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+try:
+    from common import LAB_DATA, in_fresh_process, parser, write_result
+    from training import plot_success, preset, run, steps_to
+except ImportError:
+    from benchmarks.common import LAB_DATA, in_fresh_process, parser, write_result
+    from benchmarks.training import plot_success, preset, run, steps_to
+
+MAZE2 = {"layout_kwargs": {"cells": 2}, "max_steps": 60}
+CHIPS = LAB_DATA / "chips"
+#: name -> env, env settings, observation the agent sees ("vectors": the positions the
+#: default run uses; "image": the lab's 64x64 view only), budget in env steps
+TASKS: dict[str, dict[str, Any]] = {
+    "maze2": dict(env="Maze-v0", env_kwargs=MAZE2, budget=16000),
+    "maze2-image": dict(env="Maze-v0", env_kwargs=MAZE2, obs="image", budget=24000),
+    "maze2-levels": dict(env="Maze-v0", env_kwargs={**MAZE2, "action_type": "levels"},
+                         budget=16000),
+    "maze2-continuous": dict(env="Maze-v0", env_kwargs={**MAZE2, "action_type": "continuous"},
+                             budget=24000),
+    # the lab's scheme (issue 16's other simulator): targets around a random start, 200 steps
+    "maze4-around": dict(env="Maze-v0", env_kwargs={"max_steps": 200, "target_mode": "around",
+                                                    "start_mode": "random"}, budget=32000),
+    "maze4": dict(env="Maze-v0", env_kwargs={"max_steps": 200}, budget=64000,
+                  best=("configs/maze4.yaml", "agent_maze_4x4.json")),
+    "vascular": dict(env="Vascular-v0", env_kwargs={}, budget=32000),
+    "racetrack": dict(env="Racetrack-v0", env_kwargs={}, budget=32000),
+    "aneurysm": dict(env="Aneurysm-v0", env_kwargs={}, budget=32000),
+    "flow": dict(env="FlowChannel-v0", env_kwargs={}, budget=32000),
+    **{f"chip-{name}": dict(env="FromMask-v0", env_kwargs={"path": str(CHIPS / f"{file}.png")},
+                            budget=32000)
+       for name, file in (("maze_1", "maze_1"), ("maze_2", "maze_2"),
+                          ("4_squares", "4_squares"),
+                          ("racetrack", "default_mask_racetrack"),
+                          ("vascular", "default_segmentation_vascular_large"))},
+}
+EVALS_PER_RUN = 16
+
+
+def task_config(name: str, budget: int | None, threads: int, quick: bool = False
+                ) -> dict[str, Any]:
+    """The TrainConfig fields of task ``name``: default.yaml's agent, the task's env."""
+    task = TASKS[name]
+    cfg = preset("default", settings={}, env=f"microdreamer/{task['env']}",
+                 env_kwargs=dict(task["env_kwargs"]))
+    total = budget or task["budget"]
+    every = max(1000, total // EVALS_PER_RUN // 1000 * 1000)
+    cfg.update(total_steps=total, eval_every=every, checkpoint_every=every * 4,
+               threads=threads)
+    if quick:
+        cfg.update(total_steps=600, prefill=200, eval_every=300, eval_episodes=2,
+                   train_ratio=8.0, target_success=None)
+    if task.get("obs") == "image":
+        cfg["agent"] = {**cfg["agent"], "encoder_keys": ["image"], "decoder_keys": ["image"]}
+    return cfg
+
+
+def run_one(name: str, budget: int | None, threads: int, out_dir: Path | None,
+            quick: bool = False) -> dict:
+    """Train task ``name`` once; its summary row."""
+    cfg = task_config(name, budget, threads, quick)
+    summary = run(f"recipe-{name}", out_dir=out_dir, **cfg)
+    hist = summary["history"]
+    return {"task": name, "env": cfg["env"], "env_kwargs": cfg["env_kwargs"],
+            "budget": cfg["total_steps"], "steps_to_90": steps_to(hist, 0.9),
+            "best_success": max((h["eval/success_rate"] for h in hist), default=None),
+            "final_success": summary["final_success"], "updates": summary["updates"],
+            "wall_s": round(summary["wall_s"], 1), "history": hist}
+
+
+def best_known(name: str) -> dict | None:
+    """The best per-task config's result, where a committed benchmark JSON has one."""
+    best = TASKS[name].get("best")
+    if not best:
+        return None
+    config, result = best
+    path = Path(__file__).resolve().parent / "results" / result
+    if not path.exists():
+        return {"config": config}
+    headline = json.loads(path.read_text())["headline"]
+    return {"config": config, "steps_to_90": headline.get("steps_to_90"), "result": result}
+
+
+def main() -> None:
+    """Run the suite (or ``--tasks``) and write the JSON and PNG."""
+    started = time.time()
+    p = parser("recipe", __doc__.splitlines()[0])
+    p.add_argument("--tasks", default=",".join(TASKS),
+                   help=f"comma-separated task names (default: all): {', '.join(TASKS)}")
+    p.add_argument("--budget", type=int, default=None,
+                   help="env steps per task (default: each task's own)")
+    p.add_argument("--jobs", type=int, default=1, help="tasks trained at once")
+    p.add_argument("--runs", type=Path, default=None, help="keep the run folders here")
+    p.add_argument("--one", default=None, help=argparse.SUPPRESS)  # the worker's task
+    args = p.parse_args()
+    names = [n.strip() for n in args.tasks.split(",") if n.strip()]
+    unknown = [n for n in names if n not in TASKS]
+    if unknown:
+        p.error(f"unknown task(s) {unknown}: choose from {', '.join(TASKS)}")
+    threads = max(1, (os.cpu_count() or 2) // max(1, args.jobs))
+    if args.one:  # a worker process: one task, its row on a RESULT line
+        row = run_one(args.one, args.budget, threads, args.runs, args.quick)
+        print("RESULT " + json.dumps(row, default=float))
+        return
+    if args.quick:
+        names = names[:2]
+
+    def one(name: str) -> dict:
+        extra = ["--budget", str(args.budget)] if args.budget else []
+        extra += ["--runs", str(args.runs)] if args.runs else []
+        extra += ["--quick"] if args.quick else []
+        return in_fresh_process(__file__, ["--one", name, "--jobs", str(args.jobs), *extra],
+                                f"task {name}", timeout=24 * 3600)
+
+    with ThreadPoolExecutor(max(1, args.jobs)) as pool:
+        rows = list(pool.map(one, names))
+    for row in rows:
+        row["best_known"] = best_known(row["task"])
+    print(f"{'task':18s} {'budget':>7s} {'steps_to_90':>11s} {'best':>5s} {'wall min':>8s}")
+    for r in rows:
+        print(f"{r['task']:18s} {r['budget']:7d} {str(r['steps_to_90']):>11s} "
+              f"{r['best_success']:5.2f} {r['wall_s'] / 60:8.1f}")
+    headline = {"tasks_solved_with_defaults": sum(r["steps_to_90"] is not None for r in rows),
+                "tasks": len(rows),
+                "steps_to_90": {r["task"]: r["steps_to_90"] for r in rows},
+                "best_success": {r["task"]: r["best_success"] for r in rows}}
+    path = write_result("recipe", args, headline, {"tasks": rows}, started)
+    plot_success({r["task"]: r["history"] for r in rows}, path.with_suffix(".png"),
+                 threshold=0.9)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

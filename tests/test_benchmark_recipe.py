@@ -1,0 +1,57 @@
+"""benchmarks/recipe.py: every task of the suite is a valid run of the shipped defaults."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import recipe  # noqa: E402
+
+from microdreamer.cli import load_config  # noqa: E402
+from microdreamer.train import TrainConfig, check_config  # noqa: E402
+
+
+@pytest.mark.parametrize("name", list(recipe.TASKS))
+def test_every_task_builds_with_the_default_agent(name, tmp_path, request):
+    task = recipe.TASKS[name]
+    if task["env"] == "FromMask-v0":
+        request.getfixturevalue("shared_data")  # the lab's chip maps: skip without them
+    cfg = recipe.task_config(name, None, threads=1)
+    # nothing but the env, the observation's routing and the schedule differ from default
+    agent = dict(cfg["agent"])
+    if task.get("obs") == "image":
+        assert agent.pop("encoder_keys") == ["image"] and agent.pop("decoder_keys") == ["image"]
+    default = load_config("default", {})["agent"]
+    assert {k: v for k, v in agent.items() if k not in ("encoder_keys", "decoder_keys")} == {
+        k: v for k, v in default.items() if k not in ("encoder_keys", "decoder_keys")}
+    assert cfg["total_steps"] == task["budget"] and cfg["eval_every"] >= 1000
+    check_config(TrainConfig.from_dict({**cfg, "run_dir": str(tmp_path / name)}))
+    assert not (tmp_path / name).exists()
+
+
+def test_unknown_task_is_refused(capsys, monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["recipe.py", "--tasks", "maze9"])
+    with pytest.raises(SystemExit):
+        recipe.main()
+    assert "unknown task(s) ['maze9']" in capsys.readouterr().err
+
+
+def test_recipe_quick_runs_as_written(tmp_path):
+    # README: python benchmarks/recipe.py (here its --quick smoke form on one task)
+    import json
+    import subprocess
+
+    out = tmp_path / "recipe.json"
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "recipe.py"), "--quick",
+                          "--tasks", "maze2-levels", "--out", str(out)],
+                         capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-2000:]
+    record = json.loads(out.read_text())
+    assert record["headline"]["tasks"] == 1
+    row = record["detail"]["tasks"][0]
+    assert row["task"] == "maze2-levels" and row["updates"] > 0 and row["history"]
