@@ -45,6 +45,7 @@ from common import LAB_CHIP, LAB_SESSIONS, out_path, parser, write_result  # noq
 
 from microdreamer import calibration as cal  # noqa: E402
 from microdreamer.physics import BENCH_DIRECTIONS, PhysicsConfig, Randomization  # noqa: E402
+from microdreamer.progress import StepProgress  # noqa: E402
 
 DEFAULT_LOGS, DEFAULT_CHIP = LAB_SESSIONS, LAB_CHIP
 NAME = "calibration"
@@ -171,9 +172,13 @@ def main(argv: list[str] | None = None) -> int:
 
     # 2. In-sample: shared physics + per-session factors fitted on every session.
     print("\nfitting the shared physics on all sessions ...", flush=True)
-    fit = cal.fit_shared(logs, layout, defaults, FACTORS, rounds=1 if args.quick else 2,
-                         latencies=None if args.quick else (4, 5, 6), seed=seed,
-                         quick=args.quick, log=say)
+    rounds = 1 if args.quick else 2
+    total = cal.shared_fit_steps(len(logs), FACTORS, rounds, args.quick)
+    with StepProgress(total, "shared fit") as bar:
+        fit = cal.fit_shared(logs, layout, defaults, FACTORS, rounds=rounds,
+                             latencies=None if args.quick else (4, 5, 6), seed=seed,
+                             quick=args.quick, log=say,
+                             on_step=lambda e: bar.advance(e["step"]))
     cfgs = [f.apply(fit.physics) for f in fit.factors]
     real = cal.log_statistics(cal.concat(logs), layout)
     sim = cal.pooled_statistics(logs, layout, cfgs, eval_seed)
@@ -210,8 +215,12 @@ def main(argv: list[str] | None = None) -> int:
         for i, lg in enumerate(logs):
             print(f"\nheld out: {lg.name} (shared physics on the others, factors on its first "
                   f"{HEADFRACTION:.0%}) ...", flush=True)
-            h = cal.heldout_check(logs, layout, i, defaults, FACTORS, HEADFRACTION, seed,
-                                  args.quick, log=say, episodes_too=True)
+            total = cal.heldout_steps(len(logs), FACTORS, quick=args.quick,
+                                      episodes_too=True)
+            with StepProgress(total, "held out") as bar:
+                h = cal.heldout_check(logs, layout, i, defaults, FACTORS, HEADFRACTION, seed,
+                                      args.quick, log=say, episodes_too=True,
+                                      on_step=lambda e: bar.advance(e["step"]))
             heldout.append(h)
             ep = h["episodes_split"]
             print(f"  factors {h['factors']}\n  rest: " + ", ".join(

@@ -220,6 +220,23 @@ def test_session_fit_recovers_known_factors(chamber):
     assert f.noise == pytest.approx(truth.noise, rel=0.3)
 
 
+def test_shared_fit_and_heldout_progress_counts(chamber):
+    """The calibration benchmark's bars: fit_shared and heldout_check report every session
+    fit's simulations, as many as shared_fit_steps / heldout_steps say."""
+    base = PhysicsConfig()
+    logs = [_sweep_log(chamber, cal.SessionFactors(drive=d).apply(base), 1200, seed=i)
+            for i, d in enumerate((0.7, 1.0, 1.3))]
+    factors = ("drive", "noise")
+    steps = []
+    cal.fit_shared(logs[:2], chamber, base, factors, rounds=1, quick=True,
+                   on_step=steps.append)
+    assert len(steps) == cal.shared_fit_steps(2, factors, rounds=1, quick=True) > 0
+    steps.clear()
+    cal.heldout_check(logs, chamber, 0, base, factors, quick=True, head_factors=("drive",),
+                      on_step=steps.append)
+    assert len(steps) == cal.heldout_steps(3, factors, ("drive",), quick=True)
+
+
 @pytest.fixture(scope="module")
 def bench_slice():
     logs = cal.load_sessions([LOGS], max_rows=3000)

@@ -1036,7 +1036,8 @@ class SharedFit:
 def fit_shared(logs: Sequence[BenchLog], layout: Layout, base: PhysicsConfig | None = None,
                factors: Sequence[str] = DEFAULT_FACTORS, rounds: int = 2,
                latencies: Sequence[int] | None = None, seed: int = 0, quick: bool = False,
-               log: Callable[[str], None] | None = None) -> SharedFit:
+               log: Callable[[str], None] | None = None,
+               on_step: Callable[[dict], None] | None = None) -> SharedFit:
     """Fit the shared physics on several sessions, each with its own factors.
 
     Alternates ``rounds`` times: the session factors of each log (:func:`fit_session`, on
@@ -1045,7 +1046,8 @@ def fit_shared(logs: Sequence[BenchLog], layout: Layout, base: PhysicsConfig | N
     drift with every session replayed with its factors (:func:`fit_gains`). The latency
     (``latencies``; default: keep ``base``'s) is chosen on the first round by the pooled
     drift lag profile. The shared noise tail (``noise_dof``) is searched on a small grid
-    with the factors held. ``log`` receives progress lines.
+    with the factors held. ``log`` receives progress lines and ``on_step`` every session
+    fit's searched points (:func:`shared_fit_steps` says about how many).
     """
     say = log or (lambda s: None)
     cfg = base or PhysicsConfig()
@@ -1057,7 +1059,8 @@ def fit_shared(logs: Sequence[BenchLog], layout: Layout, base: PhysicsConfig | N
     for rnd in range(rounds):
         t0 = time.time()
         fac = [fit_session(lg, layout, cfg, factors, seed, real=r, start=f,
-                           repeats=1 if quick or len(lg) > 4000 else None, quick=quick)
+                           repeats=1 if quick or len(lg) > 4000 else None, quick=quick,
+                           on_step=on_step)
                for lg, r, f in zip(logs, reals, fac, strict=True)]
         cfg, fac = normalize_factors(cfg, fac)
         if rnd == 0 and latencies:
@@ -1097,6 +1100,21 @@ def fit_shared(logs: Sequence[BenchLog], layout: Layout, base: PhysicsConfig | N
     return SharedFit(_round_cfg(cfg), fac, record)
 
 
+def shared_fit_steps(sessions: int, factors: Sequence[str] = DEFAULT_FACTORS,
+                     rounds: int = 2, quick: bool = False) -> int:
+    """About how many ``on_step`` calls :func:`fit_shared` makes (its session fits; the
+    shared gains' own simulations are not counted)."""
+    return rounds * sessions * fit_steps(factors, quick)
+
+
+def heldout_steps(sessions: int, factors: Sequence[str] = DEFAULT_FACTORS,
+                  head_factors: Sequence[str] = SHORT_LOG_FACTORS, quick: bool = False,
+                  episodes_too: bool = False) -> int:
+    """About how many ``on_step`` calls :func:`heldout_check` makes on ``sessions`` logs."""
+    head = fit_steps(head_factors, quick) * (2 if episodes_too else 1)
+    return shared_fit_steps(sessions - 1, factors, 1 if quick else 2, quick) + head
+
+
 # ----------------------------------------------------------------------------- checks
 def evaluate(log: BenchLog, layout: Layout, cfg: PhysicsConfig, seed: int = 1,
              real: dict | None = None) -> tuple[dict, dict, dict]:
@@ -1112,7 +1130,8 @@ def heldout_check(logs: Sequence[BenchLog], layout: Layout, index: int,
                   factors: Sequence[str] = DEFAULT_FACTORS,
                   fraction: float = 0.2, seed: int = 0, quick: bool = False,
                   log: Callable[[str], None] | None = None, episodes_too: bool = False,
-                  head_factors: Sequence[str] = SHORT_LOG_FACTORS) -> dict:
+                  head_factors: Sequence[str] = SHORT_LOG_FACTORS,
+                  on_step: Callable[[dict], None] | None = None) -> dict:
     """Leave-one-session-out: fit the shared physics (with ``factors`` per training session)
     on every log but ``logs[index]``, fit only that log's ``head_factors`` on its first
     ``fraction`` of rows, and predict the
@@ -1120,14 +1139,15 @@ def heldout_check(logs: Sequence[BenchLog], layout: Layout, index: int,
     (no session factors) beside them. With ``episodes_too``, also the same with the
     factors fitted on every ``1/fraction``-th episode and checked on the others
     (``episodes_split``): it separates a session that changes along the run (the head
-    does not represent the rest) from factors that do not transfer."""
+    does not represent the rest) from factors that do not transfer. ``on_step`` as in
+    :func:`fit_shared`, over every fit here (:func:`heldout_steps`)."""
     train = [lg for i, lg in enumerate(logs) if i != index]
     held = logs[index]
     fit = fit_shared(train, layout, base, factors, rounds=1 if quick else 2, seed=seed,
-                     quick=quick, log=log)
+                     quick=quick, log=log, on_step=on_step)
     head, rest = held.split(fraction=fraction)
     f = fit_session(head, layout, fit.physics, head_factors, seed, quick=quick,
-                    repeats=2 if quick else None)
+                    repeats=2 if quick else None, on_step=on_step)
     real_rest = log_statistics(rest, layout)
     _, _, err = evaluate(rest, layout, f.apply(fit.physics), seed + 1, real_rest)
     _, _, err_shared = evaluate(rest, layout, fit.physics, seed + 1, real_rest)
@@ -1144,7 +1164,7 @@ def heldout_check(logs: Sequence[BenchLog], layout: Layout, index: int,
         every = max(2, int(round(1 / fraction)))
         part, others = held.episode_split(every)
         g = fit_session(part, layout, fit.physics, head_factors, seed, quick=quick,
-                        repeats=2 if quick else None)
+                        repeats=2 if quick else None, on_step=on_step)
         _, _, err_ep = evaluate(others, layout, g.apply(fit.physics), seed + 1)
         out["episodes_split"] = {"every": every, "fit_rows": len(part),
                                  "check_rows": len(others), "factors": g.as_dict(),
