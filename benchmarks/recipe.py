@@ -17,7 +17,7 @@ import json
 import os
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -89,6 +89,52 @@ def run_one(name: str, budget: int | None, threads: int, out_dir: Path | None,
             "wall_s": round(summary["wall_s"], 1), "history": hist}
 
 
+def row_from_run(name: str, run_dir: Path) -> dict:
+    """A task's row from its run folder (``--collect``: a suite stopped part-way, or runs
+    trained elsewhere); ``finished`` says whether it reached 90% or its budget."""
+    import yaml
+
+    from microdreamer.runs import read_metrics
+
+    cfg = yaml.safe_load((run_dir / "config.yaml").read_text())["train"]
+    records = read_metrics(run_dir / "metrics.jsonl")
+    if not records:
+        raise SystemExit(f"{run_dir}: no metrics yet")
+    start = records[0]["time"]
+    hist = [{"step": m["step"], "eval/success_rate": m["eval/success_rate"],
+             "wall_s": round(m["time"] - start, 1)} for m in records if "eval/success_rate" in m]
+    steps = records[-1]["step"]
+    reached = steps_to(hist, 0.9)
+    return {"task": name, "env": cfg["env"], "env_kwargs": cfg["env_kwargs"],
+            "budget": cfg["total_steps"], "steps_to_90": reached,
+            "best_success": max((h["eval/success_rate"] for h in hist), default=None),
+            "final_success": hist[-1]["eval/success_rate"] if hist else None,
+            "updates": records[-1].get("updates"), "env_steps": steps,
+            "finished": reached is not None or steps >= cfg["total_steps"],
+            "wall_s": round(records[-1]["time"] - start, 1), "history": hist}
+
+
+def report(args: argparse.Namespace, rows: list[dict], started: float) -> None:
+    """Print the table; write the JSON and the PNG (after every finished task)."""
+    for row in rows:
+        row["best_known"] = best_known(row["task"])
+    print(f"{'task':18s} {'budget':>7s} {'steps_to_90':>11s} {'best':>5s} {'wall min':>8s}")
+    for r in rows:
+        best = "-" if r["best_success"] is None else f"{r['best_success']:.2f}"
+        print(f"{r['task']:18s} {r['budget']:7d} {str(r['steps_to_90']):>11s} "
+              f"{best:>5s} {r['wall_s'] / 60:8.1f}")
+    headline = {"tasks_solved_with_defaults": sum(r["steps_to_90"] is not None for r in rows),
+                "tasks": len(rows),
+                "steps_to_90": {r["task"]: r["steps_to_90"] for r in rows},
+                "best_success": {r["task"]: r["best_success"] for r in rows}}
+    unfinished = [r["task"] for r in rows if not r.get("finished", True)]
+    if unfinished:  # --collect of a suite still running or stopped: not judged yet
+        headline["unfinished"] = unfinished
+    path = write_result("recipe", args, headline, {"tasks": rows}, started)
+    plot_success({r["task"]: r["history"] for r in rows}, path.with_suffix(".png"),
+                 threshold=0.9)
+
+
 def best_known(name: str) -> dict | None:
     """The best per-task config's result, where a committed benchmark JSON has one."""
     best = TASKS[name].get("best")
@@ -112,6 +158,9 @@ def main() -> None:
                    help="env steps per task (default: each task's own)")
     p.add_argument("--jobs", type=int, default=1, help="tasks trained at once")
     p.add_argument("--runs", type=Path, default=None, help="keep the run folders here")
+    p.add_argument("--collect", type=Path, default=None, metavar="RUNS",
+                   help="no training: the table from the recipe-TASK run folders under RUNS "
+                        "(an earlier --runs), finished or not")
     p.add_argument("--one", default=None, help=argparse.SUPPRESS)  # the worker's task
     args = p.parse_args()
     names = [n.strip() for n in args.tasks.split(",") if n.strip()]
@@ -123,6 +172,12 @@ def main() -> None:
         row = run_one(args.one, args.budget, threads, args.runs, args.quick)
         print("RESULT " + json.dumps(row, default=float))
         return
+    if args.collect is not None:
+        found = [n for n in names if (args.collect / f"recipe-{n}" / "config.yaml").exists()]
+        if not found:
+            p.error(f"no recipe-TASK run folders under {args.collect}")
+        report(args, [row_from_run(n, args.collect / f"recipe-{n}") for n in found], started)
+        return
     if args.quick:
         names = names[:2]
 
@@ -133,21 +188,12 @@ def main() -> None:
         return in_fresh_process(__file__, ["--one", name, "--jobs", str(args.jobs), *extra],
                                 f"task {name}", timeout=24 * 3600)
 
+    rows: list[dict] = []
     with ThreadPoolExecutor(max(1, args.jobs)) as pool:
-        rows = list(pool.map(one, names))
-    for row in rows:
-        row["best_known"] = best_known(row["task"])
-    print(f"{'task':18s} {'budget':>7s} {'steps_to_90':>11s} {'best':>5s} {'wall min':>8s}")
-    for r in rows:
-        print(f"{r['task']:18s} {r['budget']:7d} {str(r['steps_to_90']):>11s} "
-              f"{r['best_success']:5.2f} {r['wall_s'] / 60:8.1f}")
-    headline = {"tasks_solved_with_defaults": sum(r["steps_to_90"] is not None for r in rows),
-                "tasks": len(rows),
-                "steps_to_90": {r["task"]: r["steps_to_90"] for r in rows},
-                "best_success": {r["task"]: r["best_success"] for r in rows}}
-    path = write_result("recipe", args, headline, {"tasks": rows}, started)
-    plot_success({r["task"]: r["history"] for r in rows}, path.with_suffix(".png"),
-                 threshold=0.9)
+        for future in as_completed([pool.submit(one, n) for n in names]):
+            rows.append(future.result())
+            rows.sort(key=lambda r: names.index(r["task"]))
+            report(args, rows, started)  # a suite stopped part-way keeps what finished
 
 
 if __name__ == "__main__":

@@ -46,12 +46,21 @@ def test_recipe_quick_runs_as_written(tmp_path):
     import json
     import subprocess
 
-    out = tmp_path / "recipe.json"
-    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "recipe.py"), "--quick",
-                          "--tasks", "maze2-levels", "--out", str(out)],
+    out, runs = tmp_path / "recipe.json", tmp_path / "runs"
+    script = str(ROOT / "benchmarks" / "recipe.py")
+    run = subprocess.run([sys.executable, script, "--quick", "--tasks", "maze2-levels",
+                          "--out", str(out), "--runs", str(runs)],
                          capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert run.returncode == 0, run.stderr[-2000:]
     record = json.loads(out.read_text())
     assert record["headline"]["tasks"] == 1
     row = record["detail"]["tasks"][0]
     assert row["task"] == "maze2-levels" and row["updates"] > 0 and row["history"]
+    # --collect rebuilds the same table from the run folders without training
+    again = tmp_path / "collected.json"
+    run = subprocess.run([sys.executable, script, "--collect", str(runs), "--out", str(again)],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-2000:]
+    collected = json.loads(again.read_text())["detail"]["tasks"][0]
+    assert collected["finished"] and collected["updates"] == row["updates"]
+    assert [h["step"] for h in collected["history"]] == [h["step"] for h in row["history"]]
