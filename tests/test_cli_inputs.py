@@ -186,6 +186,12 @@ def test_readme_commands_run(chip, tmp_path, capsys, monkeypatch):
     assert (tmp_path / "race.gif").is_file()
     assert json.loads((run / "summary.json").read_text())["env_steps"] >= 72  # resumed
     assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["planner", "race"]
+    # diagnose --checkpoint latest reads the newest checkpoint, not the best evaluation's
+    assert json.loads((run / "diagnose.json").read_text())["checkpoint"].endswith("best.pt")
+    assert main(["diagnose", str(run), "--checkpoint", "latest", "--episodes", "1",
+                 "--states", "2", "--rollouts", "2"]) == 0
+    newest = sorted((run / "checkpoints").glob("ckpt-*.pt"))[-1]
+    assert json.loads((run / "diagnose.json").read_text())["checkpoint"] == str(newest)
 
 
 # ------------------------------------------------------------------ bad config input

@@ -295,8 +295,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_run(run: str, spaces: tuple | None = None):
-    """Trainer-free loading of a run's agent (best checkpoint, else latest) and config.
+def _load_run(run: str, spaces: tuple | None = None, which: str = "best"):
+    """Trainer-free loading of a run's agent (best checkpoint, else latest; ``which=
+    "latest"``: the newest) and config.
 
     ``spaces`` (observation, action) skips making the run's own env to learn them (a run
     trained on the real bench would open the bench). Creates nothing: a path that is not
@@ -324,7 +325,7 @@ def _load_run(run: str, spaces: tuple | None = None):
         raise CLIError(f"{config}: {err}") from None
     ckpt_dir = folder / "checkpoints"
     manager = CheckpointManager(ckpt_dir) if ckpt_dir.is_dir() else None
-    path = manager and (manager.best() or manager.latest())
+    path = manager and ((manager.best() if which == "best" else None) or manager.latest())
     if path is None:
         raise CLIError(f"{ckpt_dir} holds no checkpoint yet")
     state = load_checkpoint(path, required=["agent"])  # CheckpointError: one clear line
@@ -362,7 +363,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     from microdreamer.diagnose import diagnose, summary_lines
     from microdreamer.train import make_env
 
-    cfg, agent, path = _load_run(args.run)
+    cfg, agent, path = _load_run(args.run, which=args.checkpoint)
     env = make_env(cfg)
     report = diagnose(agent, env, episodes=args.episodes, states=args.states,
                       horizon=args.horizon, rollouts=args.rollouts, seed=args.seed)
@@ -541,6 +542,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=int, default=6)
     p.add_argument("--rollouts", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--checkpoint", choices=("best", "latest"), default="best",
+                   help="the best evaluation's checkpoint (default; the untrained one when "
+                        "the first evaluation was the best) or the newest")
     p.set_defaults(func=cmd_diagnose)
 
     p = sub.add_parser("play", help="play one episode of a trained run as a GIF")
