@@ -17,10 +17,10 @@ from microdreamer.cli import parse_overrides
 
 try:
     from common import parser, write_result
-    from training import plot_success, preset, run, steps_to
+    from training import QUICK_RUN, plot_success, preset, run, steps_to
 except ImportError:
     from benchmarks.common import parser, write_result
-    from benchmarks.training import plot_success, preset, run, steps_to
+    from benchmarks.training import QUICK_RUN, plot_success, preset, run, steps_to
 
 
 def resume(run_dir: Path, budget: int | None, threads: int | None) -> dict[str, Any]:
@@ -85,8 +85,7 @@ def main() -> None:
         if args.budget is not None:
             cfg["total_steps"] = args.budget
         if args.quick:
-            cfg.update(total_steps=600, prefill=200, eval_every=300, eval_episodes=2,
-                       train_ratio=8.0, target_success=None)
+            cfg.update(QUICK_RUN)
         summary = run("agent_maze", **cfg)
     cells = cfg["env_kwargs"].get("layout_kwargs", {}).get("cells")
     headline = {"steps_to_90": summary["steps_to_90"], "final_success": summary["final_success"],

@@ -23,10 +23,10 @@ from typing import Any
 
 try:
     from common import LAB_DATA, in_fresh_process, parser, write_result
-    from training import plot_success, preset, run, steps_to
+    from training import QUICK_RUN, plot_success, preset, run, steps_to
 except ImportError:
     from benchmarks.common import LAB_DATA, in_fresh_process, parser, write_result
-    from benchmarks.training import plot_success, preset, run, steps_to
+    from benchmarks.training import QUICK_RUN, plot_success, preset, run, steps_to
 
 MAZE2 = {"layout_kwargs": {"cells": 2}, "max_steps": 60}
 CHIPS = LAB_DATA / "chips"
@@ -69,8 +69,7 @@ def task_config(name: str, budget: int | None, threads: int, quick: bool = False
     cfg.update(total_steps=total, eval_every=every, checkpoint_every=every * 4,
                threads=threads)
     if quick:
-        cfg.update(total_steps=600, prefill=200, eval_every=300, eval_episodes=2,
-                   train_ratio=8.0, target_success=None)
+        cfg.update(QUICK_RUN)
     if task.get("obs") == "image":
         cfg["agent"] = {**cfg["agent"], "encoder_keys": ["image"], "decoder_keys": ["image"]}
     return cfg

@@ -11,6 +11,10 @@ from typing import Any
 from microdreamer.progress import TrainProgress
 from microdreamer.train import TrainConfig, train
 
+#: a learning benchmark's --quick run: a few hundred env steps with updates and evaluations
+QUICK_RUN: dict[str, Any] = dict(total_steps=600, prefill=200, eval_every=300,
+                                 eval_episodes=2, train_ratio=8.0, target_success=None)
+
 
 def preset(name: str, cells: int | None = None, max_steps: int | None = None,
            settings: dict[str, Any] | None = None, **overrides: Any) -> dict[str, Any]:
