@@ -71,7 +71,12 @@ def twohot_loss(logits: torch.Tensor, target: torch.Tensor, bins: torch.Tensor,
     enc = twohot_encode(symlog(target.float()), bins)
     if reg_target is not None:
         enc = enc + reg_scale * twohot_encode(symlog(reg_target.float()), bins)
-    return -(enc * torch.log_softmax(logits.float(), -1)).sum(-1)
+    return twohot_cross_entropy(logits, enc)
+
+
+def twohot_cross_entropy(logits: torch.Tensor, encoded: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of logits (..., K) against two-hot targets (..., K): shape (...)."""
+    return -(encoded * torch.log_softmax(logits.float(), -1)).sum(-1)
 
 
 # --------------------------------------------------------------------------- categoricals

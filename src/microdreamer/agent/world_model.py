@@ -25,6 +25,7 @@ from .nets import (
     symexp,
     symlog,
     twohot_bins,
+    twohot_cross_entropy,
     twohot_encode,
     twohot_loss,
     unimix_logits,
@@ -191,8 +192,7 @@ class MultiDecoder(nn.Module):
             vec = torch.cat([obs[k].float() for k in self.vec_keys], -1)
             if self.twohot:
                 target = twohot_encode(self.scale.to_bins(vec), self.bins)
-                logp = torch.log_softmax(pred.view(*vec.shape, -1), -1)
-                total = total - (target * logp).sum((-1, -2))
+                total = total + twohot_cross_entropy(pred.view(*vec.shape, -1), target).sum(-1)
             else:
                 total = total + (pred - self.scale(vec)).square().sum(-1)
         return total
