@@ -11,6 +11,15 @@ sheeprl's DreamerV3 sizes XS and S, it times our agent built at that size's dime
 ``bf16-mixed``) in the same run, both on the CPU; ``speedup_vs_sheeprl`` is the worst of
 those ratios. If the install or run fails, the reason is recorded instead of a number. Every
 configuration, ours and sheeprl's, is timed in a fresh process.
+
+By instruction set (section ``isa``): for this CPU's own ISA and each older one PyTorch can
+emulate on it (``ATEN_CPU_CAPABILITY`` with ``ONEDNN_MAX_CPU_ISA``, set before torch loads),
+our agent at sheeprl's XS dimensions and the default run's update (``configs/default.yaml``,
+through ``default_run_speed.py``), each beside a float32 GEMM peak measured in the same
+process and the update's share of it (matmul/conv FLOPs counted by
+``torch.utils.flop_counter``). The default run is also timed beside a process spinning on
+one core (``busy``), with the trainer's thread governor (``adaptive``) and without
+(``fixed``): headline ``busy_slowdown_adaptive`` / ``busy_slowdown_fixed``.
 A full run writes ``benchmarks/results/agent_speed.json`` and ``.png``; ``--quick`` is a
 smoke run (``agent_speed_quick.json``).
 """
@@ -33,9 +42,17 @@ from microdreamer.agent import Agent, AgentConfig
 from microdreamer.agent.runtime import cpu_bf16_supported
 
 try:
-    from common import in_fresh_process, machine
+    from common import emulable_isas, gemm_peak_gflops, in_fresh_process, isa_env, machine
+    from default_run_speed import run_one as default_run_row
 except ImportError:  # run as a module from the project root
-    from benchmarks.common import in_fresh_process, machine
+    from benchmarks.common import (
+        emulable_isas,
+        gemm_peak_gflops,
+        in_fresh_process,
+        isa_env,
+        machine,
+    )
+    from benchmarks.default_run_speed import run_one as default_run_row
 
 ROOT = Path(__file__).resolve().parent
 SHEEPRL_VENV = Path("/tmp/sheeprl-venv")
@@ -104,28 +121,46 @@ def image_agent(cfg: AgentConfig, device: str = "cpu") -> Agent:
     return Agent(obs_space, gym.spaces.Discrete(4), cfg, device=device)
 
 
+def update_gflop(agent: Agent, b: int, t: int) -> float:
+    """Matmul/conv GFLOPs of one update at batch ``b`` x ``t`` (counted, not timed)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        agent.train(make_batch(b, t, np.random.default_rng(1)))
+    return counter.get_total_flops() / 1e9
+
+
 def bench_config(cfg: AgentConfig, quick: bool, device: str, latency: bool = True,
-                 updates: int = 3) -> dict:
-    """Params, updates at 16 x 64 (and the preset's batch) and policy latency of one config."""
+                 updates: int = 3, share: bool = False) -> dict:
+    """Params, updates at 16 x 64 (and the preset's batch) and policy latency of one config;
+    with ``share``, the 16 x 64 update's share of a GEMM peak measured in this process."""
     agent = image_agent(cfg, device)
     out: dict = {"params": agent.num_params(), "amp": cfg.amp, "config": cfg.to_dict()}
     if quick:
         out["update_preset_batch"] = time_updates(agent, 4, 16, 2, 10.0)
         return out
+    if share:  # before the timed updates: the counted update runs several times slower
+        out["gemm_peak_gflops"] = round(gemm_peak_gflops(), 1)
+        out["gflop_per_update"] = round(update_gflop(agent, 16, 64), 2)
     out["update_16x64"] = time_updates(agent, 16, 64, updates, 10.0 * updates)
     if [cfg.batch_size, cfg.batch_length] != [16, 64]:
         out["update_preset_batch"] = time_updates(
             agent, cfg.batch_size, cfg.batch_length, 3, 30.0)
     else:
         out["update_preset_batch"] = out["update_16x64"]
+    if share:
+        out["share_of_peak"] = round(out["gflop_per_update"] / out["update_16x64"]["s_per_update"]
+                                     / out["gemm_peak_gflops"], 3)
     if latency:
         out["policy_latency_s"] = {"envs_1": time_policy(agent, 1),
                                    "envs_16": time_policy(agent, 16)}
     return out
 
 
-def bench_in_fresh_process(kind: str, name: str, amp: str | None, threads: int) -> dict:
-    """:func:`bench_config` of one preset or matched config in a new Python process.
+def bench_in_fresh_process(kind: str, name: str, amp: str | None, threads: int,
+                           isa: str | None = None) -> dict:
+    """:func:`bench_config` of one preset or matched config in a new Python process
+    (running the kernels of ``isa`` when given, else this CPU's own).
 
     Each configuration gets a fresh process, as sheeprl does below: in one long process the
     later configurations ran up to 7% slower (allocator and compile-cache state left by the
@@ -133,7 +168,8 @@ def bench_in_fresh_process(kind: str, name: str, amp: str | None, threads: int) 
     """
     return in_fresh_process(__file__, ["--threads", str(threads), "--only",
                                        f"{kind}:{name}:{label(amp)}"],
-                            f"benchmark of {kind} {name} {label(amp)}")
+                            f"benchmark of {kind} {name} {label(amp)} {isa or ''}",
+                            env=isa_env(isa) if isa else None)
 
 
 def bench_one(spec: str, device: str) -> dict:
@@ -145,7 +181,7 @@ def bench_one(spec: str, device: str) -> dict:
     cfg = matched_config(name, amp)
     # on the CPU, where sheeprl is timed; 5 timed updates each side: the ratios are the
     # headline
-    return bench_config(cfg, False, "cpu", latency=False, updates=5)
+    return bench_config(cfg, False, "cpu", latency=False, updates=5, share=amp is None)
 
 
 def precisions(device: str) -> list[str | None]:
@@ -259,6 +295,43 @@ def sheeprl_bench(b: int, t: int, updates: int, threads: int, size: str,
 SHEEPRL_PRECISION = {None: "32-true", "bf16": "bf16-mixed"}
 
 
+# ---------------------------------------------------------------------- ISAs, shared cores
+def isa_rows(threads: int, default_updates: int = 8) -> tuple[dict, list[dict]]:
+    """Per emulable ISA: our agent at sheeprl's XS dims and the default run's update, each
+    with the GEMM peak of its own process; then the default run beside a busy core."""
+    isas = emulable_isas()
+    by_isa: dict = {}
+    rows: list[dict] = []
+    for isa in isas:
+        print(f"[agent_speed] {isa}: ours at dreamer_v3_XS dims, fp32 ...", flush=True)
+        xs = bench_in_fresh_process("matched", "dreamer_v3_XS", None, threads, isa)
+        row = default_run_row("default", isa, "adaptive", "idle", default_updates)
+        rows.append(row)
+        by_isa[isa] = {"xs_s_per_update": round(xs["update_16x64"]["s_per_update"], 3),
+                       "xs_gemm_peak_gflops": xs["gemm_peak_gflops"],
+                       "xs_share_of_peak": xs["share_of_peak"],
+                       "default_run_s_per_update": row["s_per_update"],
+                       "default_run_gemm_peak_gflops": row["gemm_peak_gflops"],
+                       "default_run_share_of_peak": row["share_of_peak"]}
+        print(f"  XS {by_isa[isa]['xs_s_per_update']:.2f} s/update, "
+              f"{xs['share_of_peak']:.0%} of {xs['gemm_peak_gflops']:.0f} GFLOP/s", flush=True)
+    rows += [default_run_row("default", isas[0], policy, load, default_updates)
+             for policy, load in (("adaptive", "busy"), ("fixed", "idle"), ("fixed", "busy"))]
+    return by_isa, rows
+
+
+def busy_slowdowns(rows: list[dict]) -> dict:
+    """Busy over idle s/update of the default run, per thread policy, on the native ISA."""
+    native = rows[0]["isa"]
+    out = {}
+    for policy in ("adaptive", "fixed"):
+        s = {r["load"]: r["s_per_update"] for r in rows
+             if (r["isa"], r["policy"]) == (native, policy)}
+        if {"idle", "busy"} <= s.keys():
+            out[f"busy_slowdown_{policy}"] = round(s["busy"] / s["idle"], 2)
+    return out
+
+
 def plot(report: dict, path: Path) -> None:
     """Updates/s at 16 x 64: our presets and matched configs beside sheeprl, per precision."""
     import matplotlib
@@ -299,6 +372,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--presets", default=None, help="comma list (default: all; quick: tiny)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-sheeprl", action="store_true")
+    ap.add_argument("--no-isa", action="store_true",
+                    help="skip the per-ISA and busy-core rows")
     ap.add_argument("--only", default=None, metavar="KIND:NAME:PREC",
                     help="time one configuration and print it, e.g. "
                          "matched:dreamer_v3_S:bf16 or preset:tiny:fp32")
@@ -332,6 +407,7 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"[agent_speed] sheeprl {size} {SHEEPRL_PRECISION[amp]} ...", flush=True)
                 sheeprl.setdefault(size, {})[label(amp)] = sheeprl_bench(
                     16, 64, 5, args.threads, size, SHEEPRL_PRECISION[amp])
+    by_isa, default_rows = ({}, []) if args.quick or args.no_isa else isa_rows(args.threads)
     headline: dict = {"updates_per_s": {
         f"{n} {p}": r.get("update_16x64", r["update_preset_batch"])["updates_per_s"]
         for n, by_prec in results.items() for p, r in by_prec.items()}}
@@ -356,10 +432,13 @@ def main(argv: list[str] | None = None) -> None:
         headline["sheeprl_unavailable"] = ({f"{s} {p}": r.get("reason")
                                             for s, b in sheeprl.items() for p, r in b.items()}
                                            or "skipped (--quick or --no-sheeprl)")
+    if by_isa:
+        headline["isa"] = by_isa
+        headline.update(busy_slowdowns(default_rows))
     versions = {"python": platform.python_version(), "torch": torch.__version__,
                 "numpy": np.__version__, "gymnasium": gym.__version__}
     report = {"headline": headline, "presets": results, "matched": matched, "sheeprl": sheeprl,
-              "pairs": pairs,
+              "pairs": pairs, "default_run_rows": default_rows,
               "command": " ".join([Path(sys.argv[0]).name] + (argv or sys.argv[1:])),
               "machine": machine(), "versions": versions, "device": device,
               "time": time.strftime("%Y-%m-%dT%H:%M:%S")}

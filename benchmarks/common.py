@@ -123,3 +123,32 @@ def in_fresh_process(script: str, args: list[str], what: str,
         if line.startswith("RESULT "):
             return json.loads(line[7:])
     raise RuntimeError(f"{what} failed in its own process:\n{run.stderr[-4000:]}")
+
+
+# oneDNN's name for each ATEN_CPU_CAPABILITY we emulate (both must be set before torch loads)
+ONEDNN_ISA = {"avx2": "AVX2", "avx512": "AVX512_CORE"}
+
+
+def emulable_isas() -> list[str]:
+    """This CPU's own vector ISA first, then the older ones PyTorch can emulate on it."""
+    import torch
+
+    native = torch.backends.cpu.get_cpu_capability().lower()
+    return ["avx512", "avx2"] if native.startswith("avx512") else ["avx2"]
+
+
+def isa_env(isa: str) -> dict[str, str]:
+    """The environment that makes a fresh process run PyTorch's and oneDNN's ``isa`` kernels."""
+    return {"ATEN_CPU_CAPABILITY": isa, "ONEDNN_MAX_CPU_ISA": ONEDNN_ISA[isa]}
+
+
+def gemm_peak_gflops(n: int = 2048, reps: int = 5) -> float:
+    """float32 GEMM GFLOP/s in this process: the peak an update's share is measured against."""
+    import torch
+
+    a = torch.randn(n, n)
+    torch.mm(a, a)  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        torch.mm(a, a)
+    return reps * 2 * n ** 3 / (time.perf_counter() - t0) / 1e9

@@ -34,12 +34,25 @@ import tempfile
 import time
 
 try:
-    from common import in_fresh_process, parser, write_result
+    from common import (
+        emulable_isas,
+        gemm_peak_gflops,
+        in_fresh_process,
+        isa_env,
+        parser,
+        write_result,
+    )
 except ImportError:  # run as a module from the project root
-    from benchmarks.common import in_fresh_process, parser, write_result
+    from benchmarks.common import (
+        emulable_isas,
+        gemm_peak_gflops,
+        in_fresh_process,
+        isa_env,
+        parser,
+        write_result,
+    )
 
 PREVIOUS = {"batch_length": 32, "train_ratio": 128}
-ONEDNN_ISA = {"avx2": "AVX2", "avx512": "AVX512_CORE"}
 STEPS = 10_000
 
 
@@ -52,12 +65,7 @@ def child(config: str, policy: str, updates: int) -> dict:
     from microdreamer.cli import load_config
     from microdreamer.train import Collector, TrainConfig, Trainer
 
-    a = torch.randn(2048, 2048)
-    torch.mm(a, a)
-    t0 = time.perf_counter()
-    for _ in range(5):
-        torch.mm(a, a)
-    peak = 5 * 2 * 2048 ** 3 / (time.perf_counter() - t0) / 1e9
+    peak = gemm_peak_gflops()
     overrides = dict(PREVIOUS) if config == "previous" else {}
     overrides["adapt_threads"] = policy == "adaptive"
     data = load_config("default", overrides)
@@ -94,17 +102,8 @@ def child(config: str, policy: str, updates: int) -> dict:
             "predicted_minutes_to_10k": round((n_updates * s + STEPS * env_s) / 60, 1)}
 
 
-def native_isas() -> list[str]:
-    """The ISAs to time: this CPU's own and the older ones PyTorch can emulate on it."""
-    import torch
-
-    native = torch.backends.cpu.get_cpu_capability().lower()
-    return ["avx512", "avx2"] if native.startswith("avx512") else ["avx2"]
-
-
 def run_one(config: str, isa: str, policy: str, load: str, updates: int) -> dict:
-    env: dict[str, str | None] = {"ATEN_CPU_CAPABILITY": isa,
-                                  "ONEDNN_MAX_CPU_ISA": ONEDNN_ISA[isa],
+    env: dict[str, str | None] = {**isa_env(isa),
                                   "OMP_WAIT_POLICY": "PASSIVE" if policy == "passive" else None}
     busy = (subprocess.Popen([sys.executable, "-c", "while True: pass"])
             if load == "busy" else None)
@@ -132,7 +131,7 @@ def main(argv: list[str] | None = None) -> None:
         print("RESULT " + json.dumps(child(*args.child.split(":"), updates)), flush=True)
         return
     started = time.time()
-    isas = native_isas()
+    isas = emulable_isas()
     native = isas[0]
     plan = [("default", native, "adaptive", "idle")]
     if not args.quick:

@@ -9,7 +9,9 @@ adaptive ratio between ``--min-ratio`` and ``--max-ratio``; ``mode=ray`` steps
 ``wallclock_speedup`` (sync wall time / parallel wall time to the success threshold; when
 a run never reaches it, its whole wall time is a lower bound), ``achieved_ratio``, and
 ``ray_wallclock_speedup`` / ``ray_achieved_ratio`` (sync against Ray, measured in the
-same run; the Ray wall time includes starting Ray and its actors). All use a training
+same run; the Ray wall time includes starting Ray and its actors). ``--modes`` picks the
+rows; a row that fails (Ray's actors never start) is recorded under ``failed`` and the
+others are still written. All use a training
 preset (by default ``configs/default.yaml``, the agent settings of ``make run``) with one
 env per actor, the env delay, the budget and the ratios changed.
 """
@@ -44,6 +46,8 @@ def main() -> None:
     p.add_argument("--config", default="default", help="training preset (default: make run's)")
     p.add_argument("--ray-actors", type=int, default=4, help="Ray env actors (0: no Ray row)")
     p.add_argument("--ray-address", default=None, help="Ray cluster (default: a local Ray)")
+    p.add_argument("--modes", default="sync,parallel,ray",
+                   help="rows to run, sync always among them (default: all three)")
     args = p.parse_args()
     base = preset(args.config, args.cells, env="microdreamer/Maze-v0",
                   env_delay_s=1.0 / args.env_rate, num_envs=1, total_steps=args.budget,
@@ -57,34 +61,50 @@ def main() -> None:
         base["agent"] = {**base.get("agent", {}), **QUICK_AGENT}
         args.train_ratio, args.min_ratio, args.max_ratio = 16.0, 8.0, 32.0
         args.ray_actors = min(args.ray_actors, 2)
-    sync = run("sync", **base, mode="sync", train_ratio=args.train_ratio)
-    par = run("parallel", **base, mode="parallel", min_ratio=args.min_ratio,
-              max_ratio=args.max_ratio)
-    runs = {"sync": sync, "parallel": par}
-    if args.ray_actors > 0 and importlib.util.find_spec("ray") is None:
-        print("note: Ray is not installed (pip install 'microdreamer[ray]'): no Ray row")
-    elif args.ray_actors > 0:
-        runs["ray"] = run("ray", **base, mode="ray", min_ratio=args.min_ratio,
-                          max_ratio=args.max_ratio, ray_actors=args.ray_actors,
-                          ray_address=args.ray_address)
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    unknown = set(modes) - {"sync", "parallel", "ray"}
+    if unknown or "sync" not in modes:
+        p.error(f"--modes: {args.modes!r}: a comma list of sync, parallel, ray with sync "
+                "(every speed-up is against it)")
+    if "ray" in modes and (args.ray_actors < 1 or importlib.util.find_spec("ray") is None):
+        print("note: no Ray row (Ray is not installed: pip install 'microdreamer[ray]', "
+              "or --ray-actors 0)")
+        modes.remove("ray")
+    settings = {"sync": dict(mode="sync", train_ratio=args.train_ratio),
+                "parallel": dict(mode="parallel", min_ratio=args.min_ratio,
+                                 max_ratio=args.max_ratio),
+                "ray": dict(mode="ray", min_ratio=args.min_ratio, max_ratio=args.max_ratio,
+                            ray_actors=args.ray_actors, ray_address=args.ray_address)}
+    runs: dict = {}
+    failed: dict = {}
+    for mode in modes:
+        try:
+            runs[mode] = run(mode, **base, **settings[mode])
+        except Exception as err:  # a failed row is recorded; the others still count
+            if mode == "sync":
+                raise
+            failed[mode] = f"{type(err).__name__}: {err}"
+            print(f"[parallel] the {mode} row failed: {failed[mode]}", flush=True)
+    sync = runs["sync"]
     t_sync = wall_to(sync["history"], args.threshold)
-    t_par = wall_to(par["history"], args.threshold)
-    reached = {"sync": t_sync is not None, "parallel": t_par is not None}
+    reached = {"sync": t_sync is not None}
     t_sync = t_sync if t_sync is not None else sync["wall_s"]
-    t_par = t_par if t_par is not None else par["wall_s"]
-    headline = {"wallclock_speedup": round(t_sync / t_par, 2),
-                "achieved_ratio": round(par["train_ratio_achieved"], 1),
-                "sync_wall_s": round(t_sync, 1), "parallel_wall_s": round(t_par, 1),
-                "reached_threshold": reached, "env_rate": args.env_rate,
-                "threshold": args.threshold}
+    headline: dict = {"sync_wall_s": round(t_sync, 1), "reached_threshold": reached,
+                      "env_rate": args.env_rate, "threshold": args.threshold}
+    for mode, prefix in (("parallel", ""), ("ray", "ray_")):
+        if mode not in runs:
+            continue
+        r = runs[mode]
+        t = wall_to(r["history"], args.threshold)
+        reached[mode] = t is not None
+        t = t if t is not None else r["wall_s"]
+        headline.update({f"{prefix}wallclock_speedup": round(t_sync / t, 2),
+                         f"{prefix}achieved_ratio": round(r["train_ratio_achieved"], 1),
+                         f"{mode}_wall_s": round(t, 1)})
     if "ray" in runs:
-        ray = runs["ray"]
-        t_ray = wall_to(ray["history"], args.threshold)
-        reached["ray"] = t_ray is not None
-        t_ray = t_ray if t_ray is not None else ray["wall_s"]
-        headline.update({"ray_wallclock_speedup": round(t_sync / t_ray, 2),
-                         "ray_achieved_ratio": round(ray["train_ratio_achieved"], 1),
-                         "ray_wall_s": round(t_ray, 1), "ray_actors": args.ray_actors})
+        headline["ray_actors"] = args.ray_actors
+    if failed:
+        headline["failed"] = failed
     path = write_result("parallel", args, headline, runs, started)
     plot_success({name: r["history"] for name, r in runs.items()},
                  path.with_suffix(".png"), x="wall_s", xlabel="wall-clock s",

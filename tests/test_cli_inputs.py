@@ -140,14 +140,26 @@ def test_gymnasium_ids_are_taken_as_given():
     assert load_config(None, {"env": "Vascular-v0"})["env"] == "microdreamer/Vascular-v0"
 
 
-def test_gymnasium_env_without_dict_observation_is_a_clear_error(tmp_path, capsys):
-    # The agent reads Dict observations (image + vectors): a Box-observation env is named
-    # correctly, then refused in one line before anything is created.
+def test_standard_gymnasium_tasks_train_through_the_cli(tmp_path, capsys):
+    # Plain Box observations (CartPole's 4 floats, Pendulum's 3) are wrapped into the Dict
+    # the agent reads; the default preset's microdreamer keys (agent_xy...) are dropped.
     runs = tmp_path / "runs"
-    assert main(["train", "CartPole-v1", "--runs", str(runs)]) == 2
+    tiny = [a for a in TINY if not a.startswith("env_kwargs.")]
+    for gym_id, name in (("CartPole-v1", "cart"), ("Pendulum-v1", "pend")):
+        assert main(["train", gym_id, *tiny, "--name", name, "--runs", str(runs)]) == 0
+        out = capsys.readouterr().out
+        assert "name microdreamer observations" in out
+        saved = yaml.safe_load((runs / name / "config.yaml").read_text())["train"]
+        assert saved["env"] == gym_id and "encoder_keys" not in saved.get("agent", {})
+        assert (runs / name / "summary.json").is_file()
+
+
+def test_env_with_an_unreadable_observation_space_is_a_clear_error(tmp_path, capsys):
+    # A Tuple observation (Blackjack) is neither Dict, Box nor Discrete: one line, no folder.
+    runs = tmp_path / "runs"
+    assert main(["train", "Blackjack-v1", "--runs", str(runs)]) == 2
     line = _error_line(capsys)
-    assert "env CartPole-v1:" in line and "not a Dict" in line
-    assert "microdreamer/CartPole" not in line
+    assert "env Blackjack-v1" in line and "neither a Dict, a Box nor a Discrete" in line
     assert not runs.exists()
 
 

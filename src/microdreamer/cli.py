@@ -157,8 +157,10 @@ def load_config(name_or_path: str | None, overrides: dict, env: str | None = Non
     one without its namespace (``Maze-v0``). A preset's ``env_kwargs`` belong to the
     preset's own env: when another env is named they are dropped (a note is added to
     ``notes``), so that env runs with its own defaults plus the ``env_kwargs.*``
-    overrides given here. ``physics=`` and ``randomize=`` are short for
-    ``env_kwargs.physics=`` and ``env_kwargs.randomize=``.
+    overrides given here; for an env outside ``microdreamer/`` the preset's
+    ``agent.encoder_keys`` / ``decoder_keys`` (microdreamer observation keys) are dropped
+    too. ``physics=`` and ``randomize=`` are short for ``env_kwargs.physics=`` and
+    ``env_kwargs.randomize=``.
     """
     from microdreamer.train import resolve_env_id
 
@@ -181,6 +183,12 @@ def load_config(name_or_path: str | None, overrides: dict, env: str | None = Non
                 notes.append(f"note: {new} is not the preset's env ({old}): the preset's "
                              f"env_kwargs {dropped} are not used; {new} runs with its own "
                              "defaults (set env_kwargs.KEY=VALUE to change one)")
+            agent = data.get("agent") or {}
+            if not new.startswith("microdreamer/"):  # the keys name agent_xy, target_xy...
+                keys = {k: agent.pop(k) for k in ("encoder_keys", "decoder_keys") if k in agent}
+                if keys and notes is not None:
+                    notes.append(f"note: the preset's agent {keys} name microdreamer "
+                                 f"observations, not {new}'s: the agent reads all of them")
         data["env"] = new
     return apply_overrides(data, overrides)
 

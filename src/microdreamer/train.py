@@ -306,14 +306,6 @@ def check_config(cfg: TrainConfig, resume: bool = False) -> AgentConfig:
         obs_space, act_space = env.observation_space, env.action_space
     finally:
         env.close()
-    if not isinstance(obs_space, gym.spaces.Dict):
-        shape = getattr(obs_space, "shape", None)
-        raise ConfigError(f"env {cfg.env}: its observation space is a "
-                          f"{type(obs_space).__name__}{f' of shape {shape}' if shape else ''}, "
-                          "not a Dict: microdreamer trains on Dict observations with an "
-                          "'image' (64x64x3 uint8, also drawn in its eval GIFs) and float "
-                          "vectors, as the microdreamer/* envs return; wrap the env to "
-                          "return them")
     if not (isinstance(act_space, gym.spaces.Discrete)
             or (isinstance(act_space, gym.spaces.Box) and len(act_space.shape) == 1)):
         raise ConfigError(f"env {cfg.env}: its action space {act_space} is neither Discrete "
@@ -373,11 +365,48 @@ class SlowEnv(gym.Wrapper):
         return self.env.step(action)
 
 
+class DictObservation(gym.ObservationWrapper):
+    """A standard Gymnasium task's plain observation as the Dict the agent reads: an
+    ``HxWx3`` uint8 ``Box`` becomes ``image``; any other ``Box`` is flattened into the float
+    vector ``vector`` (its bounds kept, so the vector scaling sees them); a ``Discrete``
+    becomes a one-hot ``vector``. Other spaces raise ``ValueError``."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        space = env.observation_space
+        if isinstance(space, gym.spaces.Box) and space.dtype == np.uint8 \
+                and len(space.shape) == 3 and space.shape[-1] == 3:
+            self.key, self._convert = "image", np.asarray
+            inner: gym.spaces.Space = space
+        elif isinstance(space, gym.spaces.Box):
+            self.key = "vector"
+            low = np.asarray(space.low, np.float64).reshape(-1)
+            high = np.asarray(space.high, np.float64).reshape(-1)
+            inner = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32),
+                                   dtype=np.float32)
+            self._convert = lambda o: np.asarray(o, np.float32).reshape(-1)
+        elif isinstance(space, gym.spaces.Discrete):
+            self.key = "vector"
+            inner = gym.spaces.Box(0.0, 1.0, (int(space.n),), np.float32)
+            eye = np.eye(int(space.n), dtype=np.float32)
+            self._convert = lambda o: eye[int(o) - int(space.start)]
+        else:
+            raise ValueError(f"its observation space {space} is neither a Dict, a Box nor a "
+                             "Discrete, which the agent reads")
+        self.observation_space = gym.spaces.Dict({self.key: inner})
+
+    def observation(self, observation):
+        return {self.key: self._convert(observation)}
+
+
 def make_env(cfg: TrainConfig) -> gym.Env:
-    """One environment of the run (slowed down when ``env_delay_s`` is set)."""
+    """One environment of the run (slowed down when ``env_delay_s`` is set; a plain
+    observation wrapped into a Dict, see :class:`DictObservation`)."""
     import microdreamer  # noqa: F401  (registers the ids)
 
     env = gym.make(cfg.env, **cfg.env_kwargs)
+    if not isinstance(env.observation_space, gym.spaces.Dict):
+        env = DictObservation(env)
     if cfg.env_delay_s > 0:
         env = SlowEnv(env, cfg.env_delay_s)
     return env
@@ -397,40 +426,22 @@ def evaluate(agent: Agent, cfg: TrainConfig, episodes: int, seed: int,
              on_episode: Callable[[bool], None] | None = None) -> dict[str, float]:
     """Greedy episodes on a fresh env: success rate, return, steps to target, collisions.
 
-    ``on_episode(success)`` is called after each episode (a progress bar)."""
+    The agent's side of :func:`microdreamer.evaluation.evaluate_policy` (the loop every
+    baseline is scored with too). ``on_episode(success)`` is called after each episode
+    (a progress bar); ``gif_path`` gets the first episode as a GIF."""
+    from .evaluation import AgentPolicy, evaluate_policy
+
     env = make_env(cfg)
-    successes, returns, lengths, collisions, frames = [], [], [], [], []
-    for ep in range(episodes):
-        obs, info = env.reset(seed=seed + ep)
-        state, first, done = None, np.array([True]), False
-        ret, n, col = 0.0, 0, 0
-        while not done:
-            if ep == 0 and gif_path is not None:
-                frames.append(obs["image"])
-            batch = {k: v[None] for k, v in obs.items()}
-            action, state = agent.policy(batch, state, first, greedy=True)
-            obs, r, term, trunc, info = env.step(action[0])
-            first = np.array([False])
-            ret, n = ret + float(r), n + 1
-            col += int(info.get("collided", False))
-            done = term or trunc
-        successes.append(bool(info.get("is_success", False)))
-        if on_episode is not None:
-            on_episode(successes[-1])
-        returns.append(ret)
-        lengths.append(n)
-        collisions.append(col)
-        if ep == 0 and gif_path is not None:
-            frames.append(obs["image"])
-    env.close()
-    if gif_path is not None and frames:
-        write_gif([f.repeat(4, 0).repeat(4, 1) for f in frames], gif_path, fps=8)
-    ok = [n for n, s in zip(lengths, successes, strict=True) if s]
-    return {"eval/success_rate": float(np.mean(successes)),
-            "eval/return": float(np.mean(returns)),
-            "eval/steps_to_target": float(np.mean(ok)) if ok else math.nan,
-            "eval/collisions": float(np.mean(collisions)),
-            "eval/episodes": episodes}
+    try:
+        r = evaluate_policy(env, AgentPolicy(agent, greedy=True), episodes=episodes, seed=seed,
+                            on_episode=on_episode, record_frames=gif_path is not None)
+    finally:
+        env.close()
+    if gif_path is not None and r["frames"]:
+        write_gif([f.repeat(4, 0).repeat(4, 1) for f in r["frames"]], gif_path, fps=8)
+    return {"eval/success_rate": r["success_rate"], "eval/return": r["return"],
+            "eval/steps_to_target": r["steps_to_target"], "eval/collisions": r["collisions"],
+            "eval/path_efficiency": r["path_efficiency"], "eval/episodes": episodes}
 
 
 class Trainer:

@@ -139,28 +139,16 @@ def run_planner(env: MicroRobotEnv, episodes: int = 20, seed: int = 0,
                 record: bool = False) -> dict:
     """Run the planner for ``episodes``; return success rate, returns, lengths, frames.
 
+    A thin caller of :func:`microdreamer.evaluation.evaluate_policy` (the same loop and
+    metrics as every other controller), with the key names ``microdreamer plan`` writes.
     ``record`` keeps the processed frames of the first episode (for a GIF).
     """
-    planner = planner or GeodesicPlanner()
-    successes, returns, lengths, collisions = [], [], [], []
-    frames: list[np.ndarray] = []
-    for ep in range(episodes):
-        obs, info = env.reset(seed=seed + ep)
-        done, ret, n, col = False, 0.0, 0, 0
-        if record and ep == 0:
-            frames.append(obs["image"])
-        while not done:
-            obs, r, term, trunc, info = env.step(planner.act(env))
-            ret += r
-            n += 1
-            col += int(info.get("collided", False))
-            done = term or trunc
-            if record and ep == 0:
-                frames.append(obs["image"])
-        successes.append(bool(info["is_success"]))
-        returns.append(ret)
-        lengths.append(n)
-        collisions.append(col)
-    return {"success_rate": float(np.mean(successes)), "mean_return": float(np.mean(returns)),
-            "mean_length": float(np.mean(lengths)), "mean_collisions": float(np.mean(collisions)),
-            "episodes": episodes, "frames": frames}
+    from ..evaluation import evaluate_policy
+    from .simple import PlannerPolicy
+
+    r = evaluate_policy(env, PlannerPolicy(planner), episodes=episodes, seed=seed,
+                        record_frames=record)
+    return {"success_rate": r["success_rate"], "mean_return": r["return"],
+            "mean_length": r["length"], "mean_collisions": r["collisions"],
+            "steps_to_target": r["steps_to_target"], "path_efficiency": r["path_efficiency"],
+            "episodes": episodes, "frames": r["frames"]}
