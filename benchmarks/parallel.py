@@ -6,8 +6,8 @@ training at a fixed ratio; the parallel loop trains while the env waits, with th
 adaptive ratio between ``--min-ratio`` and ``--max-ratio``; ``mode=ray`` steps
 ``--ray-actors`` such envs at once (one per Ray env actor, a local Ray unless
 ``--ray-address``) for one learner, with the same adaptive ratio. Headline:
-``wallclock_speedup`` (sync wall time / parallel wall time to the success threshold; when
-a run never reaches it, its whole wall time is a lower bound), ``achieved_ratio``, and
+``wallclock_speedup`` (sync wall time / parallel wall time to the success threshold; null
+when the parallel run never reaches it; see :func:`speedups`), ``achieved_ratio``, and
 ``ray_wallclock_speedup`` / ``ray_achieved_ratio`` (sync against Ray, measured in the
 same run; the Ray wall time includes starting Ray and its actors). ``--modes`` picks the
 rows; a row that fails (Ray's actors never start) is recorded under ``failed`` and the
@@ -30,6 +30,38 @@ except ImportError:
 
 QUICK_AGENT = dict(deter=32, hidden=32, stoch=4, classes=4, blocks=1, units=32, cnn_depth=4,
                    mlp_layers=1, fused_norm=False)
+
+
+def speedups(runs: dict, threshold: float) -> dict:
+    """Wall time to ``threshold`` success of each row and its speed-up over sync.
+
+    A row that never reached the threshold within its budget has no speed-up (null, with
+    its whole wall time and best success beside it): its time to the threshold is unknown,
+    so sync's time over its wall time would overstate it. When sync never reached it but
+    the row did, sync's whole wall time over the row's gives a lower bound
+    (``..._lower_bound``)."""
+    sync = runs["sync"]
+    t_sync = wall_to(sync["history"], threshold)
+    reached = {"sync": t_sync is not None}
+    out: dict = {"sync_wall_s": round(t_sync if t_sync is not None else sync["wall_s"], 1),
+                 "reached_threshold": reached, "threshold": threshold}
+    for mode, prefix in (("parallel", ""), ("ray", "ray_")):
+        if mode not in runs:
+            continue
+        r = runs[mode]
+        t = wall_to(r["history"], threshold)
+        reached[mode] = t is not None
+        out[f"{prefix}achieved_ratio"] = round(r["train_ratio_achieved"], 1)
+        out[f"{mode}_wall_s"] = round(t if t is not None else r["wall_s"], 1)
+        out[f"{mode}_best_success"] = max((h["eval/success_rate"] for h in r["history"]),
+                                          default=None)
+        speedup = None
+        if t is not None and t_sync is not None:
+            speedup = round(t_sync / t, 2)
+        elif t is not None:
+            out[f"{prefix}wallclock_speedup_lower_bound"] = round(sync["wall_s"] / t, 2)
+        out[f"{prefix}wallclock_speedup"] = speedup
+    return out
 
 
 def main() -> None:
@@ -85,22 +117,8 @@ def main() -> None:
                 raise
             failed[mode] = f"{type(err).__name__}: {err}"
             print(f"[parallel] the {mode} row failed: {failed[mode]}", flush=True)
-    sync = runs["sync"]
-    t_sync = wall_to(sync["history"], args.threshold)
-    reached = {"sync": t_sync is not None}
-    t_sync = t_sync if t_sync is not None else sync["wall_s"]
-    headline: dict = {"sync_wall_s": round(t_sync, 1), "reached_threshold": reached,
-                      "env_rate": args.env_rate, "threshold": args.threshold}
-    for mode, prefix in (("parallel", ""), ("ray", "ray_")):
-        if mode not in runs:
-            continue
-        r = runs[mode]
-        t = wall_to(r["history"], args.threshold)
-        reached[mode] = t is not None
-        t = t if t is not None else r["wall_s"]
-        headline.update({f"{prefix}wallclock_speedup": round(t_sync / t, 2),
-                         f"{prefix}achieved_ratio": round(r["train_ratio_achieved"], 1),
-                         f"{mode}_wall_s": round(t, 1)})
+    headline = speedups(runs, args.threshold)
+    headline.update(env_rate=args.env_rate)
     if "ray" in runs:
         headline["ray_actors"] = args.ray_actors
     if failed:

@@ -5,9 +5,14 @@ scheme, chip map) and the observation the agent is given, with a step budget. Ev
 trains with the agent settings of ``configs/default.yaml``; nothing else is tuned per task.
 The evaluation schedule scales with the budget (16 evaluations). Each task runs in its own
 process (``--jobs`` at a time, the cores split between them).
-Headline: ``tasks_solved_with_defaults`` (greedy success >= 0.9 within the budget),
-``tasks``, and per task ``steps_to_90`` or the best success at the budget, beside the best
-per-task config found so far where there is one (``configs/maze4.yaml``: its own run).
+Two standard Gymnasium tasks (CartPole-v1, Pendulum-v1: plain Box observations, which the
+trainer wraps into the agent's Dict) have no success flag: their goal is a greedy
+evaluation return (Gymnasium's ``reward_threshold`` 475 for CartPole; -200 for Pendulum,
+which has none). Headline: ``tasks_solved_with_defaults`` (the task's goal reached within
+the budget: greedy success >= 0.9, or the return), ``tasks``, and per task
+``steps_to_goal`` (``steps_to_90`` for the success tasks) or the best success / return at
+the budget, beside the best per-task config found so far where there is one
+(``configs/maze4.yaml``: its own run).
 """
 
 from __future__ import annotations
@@ -23,15 +28,16 @@ from typing import Any
 
 try:
     from common import LAB_DATA, in_fresh_process, parser, write_result
-    from training import QUICK_RUN, plot_success, preset, run, steps_to
+    from training import QUICK_RUN, plot_success, preset, run
 except ImportError:
     from benchmarks.common import LAB_DATA, in_fresh_process, parser, write_result
-    from benchmarks.training import QUICK_RUN, plot_success, preset, run, steps_to
+    from benchmarks.training import QUICK_RUN, plot_success, preset, run
 
 MAZE2 = {"layout_kwargs": {"cells": 2}, "max_steps": 60}
 CHIPS = LAB_DATA / "chips"
 #: name -> env, env settings, observation the agent sees ("vectors": the positions the
-#: default run uses; "image": the lab's 64x64 view only), budget in env steps
+#: default run uses; "image": the lab's 64x64 view only), budget in env steps, and the goal
+#: (default: greedy success >= 0.9)
 TASKS: dict[str, dict[str, Any]] = {
     "maze2": dict(env="Maze-v0", env_kwargs=MAZE2, budget=16000),
     "maze2-image": dict(env="Maze-v0", env_kwargs=MAZE2, obs="image", budget=24000),
@@ -54,7 +60,11 @@ TASKS: dict[str, dict[str, Any]] = {
                           ("4_squares", "4_squares"),
                           ("racetrack", "default_mask_racetrack"),
                           ("vascular", "default_segmentation_vascular_large"))},
+    "cartpole": dict(env="CartPole-v1", env_kwargs={}, budget=32000, goal=("return", 475.0)),
+    "pendulum": dict(env="Pendulum-v1", env_kwargs={}, budget=32000, goal=("return", -200.0)),
 }
+SUCCESS_GOAL = ("success", 0.9)
+GOAL_KEYS = {"success": "eval/success_rate", "return": "eval/return"}
 EVALS_PER_RUN = 16
 
 
@@ -62,8 +72,8 @@ def task_config(name: str, budget: int | None, threads: int, quick: bool = False
                 ) -> dict[str, Any]:
     """The TrainConfig fields of task ``name``: default.yaml's agent, the task's env."""
     task = TASKS[name]
-    cfg = preset("default", settings={}, env=f"microdreamer/{task['env']}",
-                 env_kwargs=dict(task["env_kwargs"]))
+    # named as `microdreamer train ENV` names it: the preset's maze settings are dropped
+    cfg = preset("default", settings={"env": task["env"]}, env_kwargs=dict(task["env_kwargs"]))
     total = budget or task["budget"]
     every = max(1000, total // EVALS_PER_RUN // 1000 * 1000)
     cfg.update(total_steps=total, eval_every=every, checkpoint_every=every * 4,
@@ -75,6 +85,20 @@ def task_config(name: str, budget: int | None, threads: int, quick: bool = False
     return cfg
 
 
+def goal_columns(name: str, hist: list[dict]) -> dict:
+    """The task's goal, the first env step whose greedy evaluation reached it (None if
+    never), and its best and final evaluation values."""
+    kind, level = TASKS[name].get("goal", SUCCESS_GOAL)
+    values = [(h["step"], h[GOAL_KEYS[kind]]) for h in hist if GOAL_KEYS[kind] in h]
+    reached = next((step for step, v in values if v >= level), None)
+    out = {"goal": f"{kind} >= {level:g}", "steps_to_goal": reached,
+           f"best_{kind}": max((v for _, v in values), default=None),
+           f"final_{kind}": values[-1][1] if values else None}
+    if kind == "success":
+        out["steps_to_90"] = reached
+    return out
+
+
 def run_one(name: str, budget: int | None, threads: int, out_dir: Path | None,
             quick: bool = False) -> dict:
     """Train task ``name`` once; its summary row."""
@@ -82,10 +106,9 @@ def run_one(name: str, budget: int | None, threads: int, out_dir: Path | None,
     summary = run(f"recipe-{name}", out_dir=out_dir, **cfg)
     hist = summary["history"]
     return {"task": name, "env": cfg["env"], "env_kwargs": cfg["env_kwargs"],
-            "budget": cfg["total_steps"], "steps_to_90": steps_to(hist, 0.9),
-            "best_success": max((h["eval/success_rate"] for h in hist), default=None),
-            "final_success": summary["final_success"], "updates": summary["updates"],
-            "wall_s": round(summary["wall_s"], 1), "history": hist}
+            "budget": cfg["total_steps"], **goal_columns(name, hist),
+            "updates": summary["updates"], "wall_s": round(summary["wall_s"], 1),
+            "history": hist}
 
 
 def row_from_run(name: str, run_dir: Path) -> dict:
@@ -100,14 +123,14 @@ def row_from_run(name: str, run_dir: Path) -> dict:
     if not records:
         raise SystemExit(f"{run_dir}: no metrics yet")
     start = records[0]["time"]
-    hist = [{"step": m["step"], "eval/success_rate": m["eval/success_rate"],
-             "wall_s": round(m["time"] - start, 1)} for m in records if "eval/success_rate" in m]
+    hist = [{"step": m["step"], "wall_s": round(m["time"] - start, 1),
+             **{k: m[k] for k in GOAL_KEYS.values() if k in m}}
+            for m in records if "eval/success_rate" in m]
     steps = records[-1]["step"]
-    reached = steps_to(hist, 0.9)
+    goal = goal_columns(name, hist)
+    reached = goal["steps_to_goal"]
     return {"task": name, "env": cfg["env"], "env_kwargs": cfg["env_kwargs"],
-            "budget": cfg["total_steps"], "steps_to_90": reached,
-            "best_success": max((h["eval/success_rate"] for h in hist), default=None),
-            "final_success": hist[-1]["eval/success_rate"] if hist else None,
+            "budget": cfg["total_steps"], **goal,
             "updates": records[-1].get("updates"), "env_steps": steps,
             "finished": reached is not None or steps >= cfg["total_steps"],
             "wall_s": round(records[-1]["time"] - start, 1), "history": hist}
@@ -117,21 +140,26 @@ def report(args: argparse.Namespace, rows: list[dict], started: float) -> None:
     """Print the table; write the JSON and the PNG (after every finished task)."""
     for row in rows:
         row["best_known"] = best_known(row["task"])
-    print(f"{'task':18s} {'budget':>7s} {'steps_to_90':>11s} {'best':>5s} {'wall min':>8s}")
+    print(f"{'task':18s} {'goal':>15s} {'budget':>7s} {'steps_to_goal':>13s} {'best':>7s} "
+          f"{'wall min':>8s}")
     for r in rows:
-        best = "-" if r["best_success"] is None else f"{r['best_success']:.2f}"
-        print(f"{r['task']:18s} {r['budget']:7d} {str(r['steps_to_90']):>11s} "
-              f"{best:>5s} {r['wall_s'] / 60:8.1f}")
-    headline = {"tasks_solved_with_defaults": sum(r["steps_to_90"] is not None for r in rows),
+        best = r.get("best_success", r.get("best_return"))
+        best = "-" if best is None else f"{best:.2f}"
+        print(f"{r['task']:18s} {r['goal']:>15s} {r['budget']:7d} "
+              f"{str(r['steps_to_goal']):>13s} {best:>7s} {r['wall_s'] / 60:8.1f}")
+    headline = {"tasks_solved_with_defaults": sum(r["steps_to_goal"] is not None for r in rows),
                 "tasks": len(rows),
-                "steps_to_90": {r["task"]: r["steps_to_90"] for r in rows},
-                "best_success": {r["task"]: r["best_success"] for r in rows}}
+                "steps_to_goal": {r["task"]: r["steps_to_goal"] for r in rows},
+                "best_success": {r["task"]: r["best_success"] for r in rows
+                                 if "best_success" in r},
+                "best_return": {r["task"]: r["best_return"] for r in rows
+                                if "best_return" in r}}
     unfinished = [r["task"] for r in rows if not r.get("finished", True)]
     if unfinished:  # --collect of a suite still running or stopped: not judged yet
         headline["unfinished"] = unfinished
     path = write_result("recipe", args, headline, {"tasks": rows}, started)
-    plot_success({r["task"]: r["history"] for r in rows}, path.with_suffix(".png"),
-                 threshold=0.9)
+    plot_success({r["task"]: r["history"] for r in rows if "best_success" in r},
+                 path.with_suffix(".png"), threshold=0.9)
 
 
 def best_known(name: str) -> dict | None:

@@ -1,6 +1,7 @@
 """SB3 baselines: each algorithm trains briefly and is scored by evaluate_policy."""
 
 import sys
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -99,3 +100,15 @@ def test_bad_inputs_get_clear_errors(monkeypatch):
     monkeypatch.setitem(sys.modules, "stable_baselines3", None)  # as if not installed
     with pytest.raises(ImportError, match=r"pip install 'microdreamer\[baselines\]'"):
         train_sb3(MAZE, "ppo", total_steps=10)
+
+
+def test_readme_baselines_example_runs(capsys):
+    """The README's baselines snippet, as written, at a budget of seconds."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme[readme.index("## Baselines and evaluation"):]
+    code = section[section.index("```python") + len("```python"):section.index("```\n", 10)]
+    assert "total_steps=20_000" in code and "eval_every=5_000" in code
+    exec(code.replace("total_steps=20_000", "total_steps=300")
+         .replace("eval_every=5_000", "eval_every=150"), {})
+    success, random_success = map(float, capsys.readouterr().out.split())
+    assert 0 <= success <= 1 and 0 <= random_success <= 1

@@ -192,7 +192,8 @@ def test_readme_commands_run(chip, tmp_path, capsys, monkeypatch):
         rc = main(argv)
         assert rc == 0, (argv, capsys.readouterr().err)
         ran.add(command)
-    assert ran == {"list-envs", "train", "eval", "play", "diagnose", "plan"}
+    assert ran == {"list-envs", "train", "eval", "play", "diagnose", "plan", "report"}
+    assert "id=\"trajectories\"" in (tmp_path / "report.html").read_text()
     run = tmp_path / "runs" / "race"
     assert (run / "eval.json").is_file() and (run / "diagnose.json").is_file()
     assert (tmp_path / "race.gif").is_file()

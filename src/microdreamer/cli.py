@@ -395,6 +395,21 @@ def cmd_play(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    """Write one self-contained HTML report of runs and benchmark results (report.py)."""
+    from microdreamer.report import ReportError, build_report
+
+    if args.episodes < 0:
+        raise CLIError(f"--episodes {args.episodes}: give 0 (no rollouts) or more")
+    try:
+        out = build_report(args.inputs, args.out, episodes=args.episodes, seed=args.seed,
+                           log=print)
+    except ReportError as err:
+        raise CLIError(str(err)) from None
+    print(f"wrote {out}")
+    return 0
+
+
 SWEEP_HELP = """\
 Train several configs, each with every seed, as Ray tasks (microdreamer/distributed.py):
 each run is a normal `microdreamer train` run in runs/<name>/<config>-seed<N>/;
@@ -560,6 +575,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gif", default="play.gif")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_play)
+
+    p = sub.add_parser("report", help="write one self-contained HTML report of runs and "
+                       "benchmark results",
+                       description="Learning curves, success tables, benchmark headlines, the "
+                       "training-ratio figure, greedy trajectories over the chip and episode "
+                       "GIFs, machine and commands, in one HTML file with every image "
+                       "embedded (microdreamer/report.py). Example: microdreamer report "
+                       "runs/ benchmarks/results/ -o report.html")
+    p.add_argument("inputs", nargs="+", metavar="RUN_OR_RESULT",
+                   help="run folders, benchmark result JSONs, PNG figures, or folders "
+                        "holding them (searched recursively)")
+    p.add_argument("-o", "--out", default="report.html", help="the HTML file (default: "
+                   "report.html; its folder must exist)")
+    p.add_argument("--episodes", type=int, default=3,
+                   help="greedy episodes rolled out per run for the trajectories and GIFs "
+                        "(default: 3; 0: none)")
+    p.add_argument("--seed", type=int, default=123, help="env seed of the first episode")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("sweep", help="train several configs x seeds as Ray tasks",
                        description=SWEEP_HELP,
