@@ -23,7 +23,7 @@ Metrics (means over the episodes, with per-episode lists under ``per_episode``):
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import gymnasium as gym
@@ -170,6 +170,29 @@ def evaluate_policy(env: gym.Env, policy: Policy, episodes: int = 20, seed: int 
             "path_efficiency": float(np.mean(eff)) if eff else math.nan,
             "length": float(np.mean(per["length"])),
             "episodes": int(episodes), "per_episode": per, "frames": frames}
+
+
+#: the keys a success rate goes by: evaluate_policy / train_sb3 histories, the trainer's
+SUCCESS_KEYS = ("success_rate", "eval/success_rate")
+
+
+def steps_to_success(history: Sequence[Mapping[str, Any]], rate: float = 0.9) -> int | None:
+    """The first env step whose evaluation reached success ``rate`` (None if none did).
+
+    One reading of a learning curve for every learner, so sample-efficiency figures compare:
+    entries are ``{"step": ..., "success_rate" | "eval/success_rate": ...}`` (a
+    :func:`~microdreamer.baselines.sb3.train_sb3` history, the trainer's eval history);
+    entries without a success rate are skipped, and the order of the entries does not matter.
+    """
+    reached = []
+    for entry in history:
+        key = next((k for k in SUCCESS_KEYS if k in entry), None)
+        if key is None:
+            continue
+        value = float(entry[key])
+        if math.isfinite(value) and value >= rate:
+            reached.append(int(entry["step"]))
+    return min(reached) if reached else None
 
 
 class AgentPolicy:

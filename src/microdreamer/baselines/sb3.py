@@ -155,8 +155,9 @@ def train_sb3(env: str | Callable[..., gym.Env], algo: str = "ppo",
         algo: ``ppo`` (any action space), ``sac`` (Box actions) or ``dqn`` (Discrete).
         obs_keys: Dict keys the model sees (e.g. ``["agent_xy", "target_xy"]``); all if None.
         eval_every: evaluate every so many env steps (and always once at the end) with
-            :func:`~microdreamer.evaluation.evaluate_policy` on a separate env, the same
-            ``eval_episodes`` episodes from ``eval_seed`` each time, so the points compare.
+            :func:`~microdreamer.evaluation.evaluate_policy` on a separate env:
+            ``eval_episodes`` episodes seeded from ``eval_seed`` + the env step, as the
+            trainer seeds the agent's evaluations, so both are scored on the same episodes.
         on_eval: called with each history entry (progress, logging).
         policy: SB3 policy name; default ``MultiInputPolicy`` for Dict observations,
             ``CnnPolicy`` for images, else ``MlpPolicy``.
@@ -203,8 +204,10 @@ def train_sb3(env: str | Callable[..., gym.Env], algo: str = "ppo",
             steps = int(model.num_timesteps)
             if history and history[-1]["step"] == steps:
                 return
+            # seeded as the trainer seeds the agent's (eval_seed + env step): at the same
+            # step every learner is scored on the same episodes
             r = evaluate_policy(eval_env, SB3Policy(model), episodes=int(eval_episodes),
-                                seed=eval_seed)
+                                seed=eval_seed + steps)
             entry = {"step": steps, "wall_s": time.time() - started,
                      **{k: v for k, v in r.items() if k not in ("per_episode", "frames")}}
             history.append(entry)
