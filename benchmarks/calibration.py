@@ -53,6 +53,7 @@ TARGET_INSAMPLE = 0.15
 TARGET_HELDOUT = 0.20
 HEADFRACTION = 0.2
 FACTORS = cal.DEFAULT_FACTORS
+LAWS = cal.DRIVE_LAW_GRID  # searched on the fitted sessions only, in every fit
 HELDOUT_KEYS = ("heldout_worst_median_rel_err", "heldout_worst_p90_rel_err",
                 "heldout_worst_drift_rel_err")
 INSAMPLE_KEYS = ("displacement_median_rel_err", "displacement_p90_rel_err", "drift_rel_err")
@@ -116,6 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-fit", action="store_true",
                    help="only evaluate the current defaults (no fitting)")
+    p.add_argument("--heldout-only", action="store_true",
+                   help="only the leave-one-session-out check (no in-sample fit, no explain)")
     args = p.parse_args(argv)
     if argv is not None:  # write_result records sys.argv as the command
         sys.argv = [sys.argv[0], *argv]
@@ -170,6 +173,15 @@ def main(argv: list[str] | None = None) -> int:
         _finish(args, headline, detail, per_plot, t0, INSAMPLE_KEYS, TARGET_INSAMPLE)
         return 0
 
+    if args.heldout_only:
+        heldout = _heldout(logs, layout, defaults, seed, args.quick, say)
+        headline = _heldout_headline(heldout)
+        detail.update(heldout=heldout, baselines=base_err,
+                      targets={k: TARGET_HELDOUT for k in HELDOUT_KEYS},
+                      passed_heldout=all(headline[k] < TARGET_HELDOUT for k in HELDOUT_KEYS))
+        _finish(args, headline, detail, per_plot, t0, HELDOUT_KEYS, TARGET_HELDOUT)
+        return 0
+
     # 2. In-sample: shared physics + per-session factors fitted on every session.
     print("\nfitting the shared physics on all sessions ...", flush=True)
     rounds = 1 if args.quick else 2
@@ -178,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
         fit = cal.fit_shared(logs, layout, defaults, FACTORS, rounds=rounds,
                              latencies=None if args.quick else (4, 5, 6), seed=seed,
                              quick=args.quick, log=say,
-                             on_step=lambda e: bar.advance(e["step"]))
+                             on_step=lambda e: bar.advance(e["step"]), drive_laws=LAWS)
     cfgs = [f.apply(fit.physics) for f in fit.factors]
     real = cal.log_statistics(cal.concat(logs), layout)
     sim = cal.pooled_statistics(logs, layout, cfgs, eval_seed)
@@ -210,36 +222,9 @@ def main(argv: list[str] | None = None) -> int:
     coverage = {name: r["fitted"] for name, r in zip(explain["sessions"], chosen, strict=True)}
 
     # 4. Leave one session out.
-    heldout = []
-    if len(logs) >= 2:
-        for i, lg in enumerate(logs):
-            print(f"\nheld out: {lg.name} (shared physics on the others, factors on its first "
-                  f"{HEADFRACTION:.0%}) ...", flush=True)
-            total = cal.heldout_steps(len(logs), FACTORS, quick=args.quick,
-                                      episodes_too=True)
-            with StepProgress(total, "held out") as bar:
-                h = cal.heldout_check(logs, layout, i, defaults, FACTORS, HEADFRACTION, seed,
-                                      args.quick, log=say, episodes_too=True,
-                                      on_step=lambda e: bar.advance(e["step"]))
-            heldout.append(h)
-            ep = h["episodes_split"]
-            print(f"  factors {h['factors']}\n  rest: " + ", ".join(
-                f"{k} {v:.3f}" for k, v in _short(h["errors"]).items())
-                + "\n  shared only: " + ", ".join(
-                f"{k} {v:.3f}" for k, v in _short(h["errors_shared_only"]).items())
-                + "\n  the real head itself vs the rest: " + ", ".join(
-                f"{k} {v:.3f}" for k, v in _short(h["errors_real_head_vs_rest"]).items())
-                + f"\n  factors on every {ep['every']}th episode, check on the others: "
-                + ", ".join(f"{k} {v:.3f}" for k, v in _short(ep["errors"]).items()),
-                flush=True)
-    worst = {
-        "heldout_worst_median_rel_err": max(h["errors"]["displacement_median_interp_rel_err"]
-                                            for h in heldout),
-        "heldout_worst_p90_rel_err": max(h["errors"]["displacement_p90_rel_err"]
-                                         for h in heldout),
-        "heldout_worst_drift_rel_err": max(h["errors"]["drift_rel_err"] for h in heldout),
-    } if heldout else {}
-    headline = {**{k: round(v, 4) for k, v in worst.items()}, **headline_of(errors)}
+    heldout = _heldout(logs, layout, defaults, seed, args.quick, say) if len(logs) >= 2 else []
+    worst = {k: v for k, v in _heldout_headline(heldout).items() if k in HELDOUT_KEYS}
+    headline = {**_heldout_headline(heldout), **headline_of(errors)}
 
     print(f"\n{'errors':<26}{'median':>8}{'p90':>7}{'drift':>7}   (in-sample | held-out 80% "
           "| defaults | lab-sim)")
@@ -265,7 +250,11 @@ def main(argv: list[str] | None = None) -> int:
                        f"per session), factors {cal.SHORT_LOG_FACTORS} on the held-out "
                        f"session's first {HEADFRACTION:.0%} rows, errors on its remaining "
                        "rows; headline: the worst held-out session; errors_real_head_vs_rest:"
-                       " the real head's own statistics against the rest",
+                       " the real head's own statistics against the rest; drive_law: the "
+                       f"law of {list(LAWS)} chosen on the training sessions only "
+                       "(calibration.fit_drive_law); sampling_floor: the mean errors of "
+                       "episode-bootstrap resamples of the held-out rest against itself "
+                       "(calibration.sampling_floor), what an exact simulator would show",
             "heldout episodes_split": "diagnostic: the same shared physics, factors fitted "
                                       "on every 5th episode of the held-out session, errors "
                                       "on its other episodes",
@@ -289,6 +278,52 @@ def main(argv: list[str] | None = None) -> int:
     })
     _finish(args, headline, detail, per_plot, t0, HELDOUT_KEYS, TARGET_HELDOUT)
     return 0
+
+
+def _heldout(logs, layout, defaults, seed: int, quick: bool, say) -> list[dict]:
+    """The leave-one-session-out check for every session in turn, printed as it goes."""
+    heldout = []
+    for i, lg in enumerate(logs):
+        print(f"\nheld out: {lg.name} (shared physics on the others, factors on its first "
+              f"{HEADFRACTION:.0%}) ...", flush=True)
+        total = cal.heldout_steps(len(logs), FACTORS, quick=quick, episodes_too=True)
+        with StepProgress(total, "held out") as bar:
+            h = cal.heldout_check(logs, layout, i, defaults, FACTORS, HEADFRACTION, seed,
+                                  quick, log=say, episodes_too=True,
+                                  on_step=lambda e: bar.advance(e["step"]), drive_laws=LAWS)
+        heldout.append(h)
+        ep = h["episodes_split"]
+        law = h["drive_law"]
+        print(f"  factors {h['factors']}\n  rest: " + ", ".join(
+            f"{k} {v:.3f}" for k, v in _short(h["errors"]).items())
+            + "\n  shared only: " + ", ".join(
+            f"{k} {v:.3f}" for k, v in _short(h["errors_shared_only"]).items())
+            + "\n  the real head itself vs the rest: " + ", ".join(
+            f"{k} {v:.3f}" for k, v in _short(h["errors_real_head_vs_rest"]).items())
+            + f"\n  factors on every {ep['every']}th episode, check on the others: "
+            + ", ".join(f"{k} {v:.3f}" for k, v in _short(ep["errors"]).items())
+            + f"\n  drive law of the training sessions: Vpp^{law['vpp_exponent']:g} "
+            f"R^{law['size_exponent']:g}; sampling floor of the rest (episode bootstrap): "
+            "median {displacement_median_interp_rel_err:.3f}, p90 {displacement_p90_rel_err:.3f}"
+            ", drift {drift_rel_err:.3f}".format(**h["sampling_floor"]), flush=True)
+    return heldout
+
+
+def _heldout_headline(heldout: list[dict]) -> dict:
+    """The worst held-out session's errors, and the worst sampling floor beside them."""
+    if not heldout:
+        return {}
+    return {
+        "heldout_worst_median_rel_err": round(max(
+            h["errors"]["displacement_median_interp_rel_err"] for h in heldout), 4),
+        "heldout_worst_p90_rel_err": round(max(
+            h["errors"]["displacement_p90_rel_err"] for h in heldout), 4),
+        "heldout_worst_drift_rel_err": round(max(
+            h["errors"]["drift_rel_err"] for h in heldout), 4),
+        # what an exact simulator would still show on the held-out rests
+        "heldout_sampling_floor_worst_drift": round(max(
+            h["sampling_floor"]["drift_rel_err"] for h in heldout), 4),
+    }
 
 
 def _finish(args, headline: dict, detail: dict, per_plot: dict, t0: float, keys: tuple,

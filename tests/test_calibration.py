@@ -325,3 +325,61 @@ def test_session_factors_inside_default_randomization_full_logs():
     for log in cal.load_sessions(SESSIONS):
         f = cal.fit_session(log, layout, PhysicsConfig(), cal.DEFAULT_FACTORS)
         assert not _outside(f, rnd), (log.name, f.as_dict())
+
+
+def _two_voltage_log(layout, cfg: PhysicsConfig, n: int, seed: int) -> cal.BenchLog:
+    """A simulated sweep at 14 Vpp for its first 30% and at 10 Vpp after (as the lab's runs
+    change the voltage along the run), with a logged blob radius, positions as ``cfg``
+    moves them."""
+    log = _sweep_log(layout, cfg, n, seed)
+    log.vpp = np.where(np.arange(n) < 0.3 * n, 14.0, 10.0)
+    log.radius_px = np.full(n, 7.0)
+    xs, ys = cal.replay(log, layout, cfg, seed=seed + 7)
+    log.x, log.y = np.rint(xs).astype(np.int64), np.rint(ys).astype(np.int64)
+    return log
+
+
+def test_drive_cells_count_frames_by_voltage_and_radius():
+    """along_by_drive: the drift along the commanded PZT, by the Vpp band and blob radius
+    band of the command's row (the drive-law fit's statistics)."""
+    x = np.array([0, 1, 2, 2, 2, 4])
+    y = np.zeros(6, int)
+    piezo = np.full(6, 2)  # right (+x)
+    vpp = np.array([10, 10, 14, 14, 14, 14.0])
+    radius = np.array([5, 5, 9, 9, 11, 11.0])
+    st = cal.motion_statistics(x, y, piezo, np.r_[True, np.zeros(5, bool)], drift_lag=0,
+                               vpp=vpp, radius_px=radius)
+    nr = len(cal.RADIUS_BANDS_PX) - 1
+    cell = lambda v, r: (np.digitize(v, cal.VPP_BANDS[1:-1]) * nr  # noqa: E731
+                         + np.digitize(r, cal.RADIUS_BANDS_PX[1:-1]))
+    counts = st["count_by_drive"]
+    assert counts.sum() == 5 and counts[cell(10, 5)] == 2 and counts[cell(14, 9)] == 2
+    assert st["along_by_drive"][cell(10, 5)] == 1.0
+    assert st["along_by_drive"][cell(14, 9)] == 0.0
+    assert st["along_by_drive"][cell(14, 11)] == 2.0
+
+
+@pytest.mark.parametrize("truth", [(2.0, 1.0), (0.5, 0.0)])
+def test_drive_law_fit_finds_the_law_that_made_the_log(chamber, truth):
+    """A log made with a known drive law (push ~ Vpp^p, 14 V first, 10 V after):
+    fit_drive_law picks that law, not the other one."""
+    base = PhysicsConfig()
+    made = base.with_updates(vpp_exponent=truth[0], size_exponent=truth[1])
+    log = _two_voltage_log(chamber, made, 10000, seed=4)
+    record = []
+    cfg = cal.fit_drive_law([log], chamber, base, ((2.0, 1.0), (0.5, 0.0)), seed=2,
+                            record=record)
+    assert (cfg.vpp_exponent, cfg.size_exponent) == truth, record
+    assert len(record) == 2
+
+
+def test_sampling_floor_shrinks_with_more_data(chamber):
+    """The episode-bootstrap floor of a log's statistics is positive and smaller for a
+    longer log of the same bench."""
+    cfg = PhysicsConfig()
+    short = _sweep_log(chamber, cfg, 1500, seed=5)
+    long = _sweep_log(chamber, cfg, 9000, seed=5)
+    a = cal.sampling_floor(short, chamber, resamples=10)
+    b = cal.sampling_floor(long, chamber, resamples=10)
+    assert a["resamples"] == 10
+    assert 0 < b["drift_rel_err"] < a["drift_rel_err"]

@@ -61,6 +61,7 @@ from .physics import (
     Randomization,
     SwarmPhysics,
     resonance_response,
+    vpp_factor,
 )
 
 N_PZT = 8
@@ -80,6 +81,12 @@ DRIFT_FLOOR_PX = 0.25
 # Frequency bands of the along-drift by frequency (Hz): the lab's fixed 2.0 MHz phase, and
 # the low, middle and high part of its 2.4-2.9 MHz sweeps.
 FREQ_BANDS_HZ = (0.0, 2.2e6, 2.5e6, 2.7e6, np.inf)
+# Drive-condition cells of the drive-law fit (:func:`fit_drive_law`): the lab's Vpp steps
+# (10, 11-12, 13, 14 V) by the logged blob radius (px; the lab raised Vpp as the swarm grew).
+VPP_BANDS = (0.0, 10.5, 12.5, 13.95, np.inf)
+RADIUS_BANDS_PX = (0.0, 6.0, 8.0, 10.0, np.inf)
+# Drive laws searched by fit_shared: (vpp_exponent, size_exponent), push ~ Vpp^p R^q.
+DRIVE_LAW_GRID = ((2.0, 1.0), (1.0, 0.5), (1.0, 0.0), (0.5, 0.5), (0.5, 0.0))
 REQUIRED_COLUMNS = ("state", "agent_location_x", "agent_location_y", "piezo", "vpp",
                     "frequency")
 # What a session fit may move: FACTOR_NAMES in the order explain_sessions adds them.
@@ -342,7 +349,8 @@ def _interp_quantile(values: np.ndarray, q: float) -> float:
 def motion_statistics(x: np.ndarray, y: np.ndarray, piezo: np.ndarray, start: np.ndarray,
                       n_pzt: int = N_PZT, lags: tuple = LAGS,
                       drift_lag: int = DRIFT_LAG, open_frames: np.ndarray | None = None,
-                      freq: np.ndarray | None = None) -> dict:
+                      freq: np.ndarray | None = None, vpp: np.ndarray | None = None,
+                      radius_px: np.ndarray | None = None) -> dict:
     """Motion statistics of a tracked trajectory, the same for real logs and simulator.
 
     Positions are rounded to integer pixels first (as the bench's tracker reports them).
@@ -369,7 +377,11 @@ def motion_statistics(x: np.ndarray, y: np.ndarray, piezo: np.ndarray, start: np
       ``along_std_by_band`` and ``count_by_band``: the mean (std, frames) of the drift
       along the commanded PZT's direction at ``drift_lag`` by the frequency band
       (``FREQ_BANDS_HZ``) of that command (the resonance of the session's bubbles shows as
-      motion that depends on the frequency).
+      motion that depends on the frequency);
+    * with ``vpp`` and ``radius_px`` ((N,) V and px of each row): ``along_by_drive``,
+      ``along_std_by_drive`` and ``count_by_drive``, the same by drive-condition cell
+      (``VPP_BANDS`` x ``RADIUS_BANDS_PX`` of the command's row, flattened Vpp-major): how
+      the push grows with the voltage and the swarm size.
     """
     x = np.rint(np.asarray(x, dtype=np.float64))
     y = np.rint(np.asarray(y, dtype=np.float64))
@@ -431,26 +443,38 @@ def motion_statistics(x: np.ndarray, y: np.ndarray, piezo: np.ndarray, start: np
         d_open, _, c_open = per_pzt(drift_lag, o[:-1])
         out.update(drift_open=d_open, count_open=c_open, open_frac=float(o[:-1][ok].mean())
                    if ok.any() else 0.0)
+    if freq is None and vpp is None:
+        return out
+    c = t - drift_lag
+    valid = ok & (c >= 0)
+    valid[valid] &= episode[c[valid]] == episode[t[valid]]
+    cc = np.clip(c, 0, None)
+    cmd = np.where(valid, piezo[cc], 0)
+    unit = np.vstack([np.zeros(2), dirs])
+    along = dx * unit[np.clip(cmd, 0, n_pzt), 0] + dy * unit[np.clip(cmd, 0, n_pzt), 1]
+    used = valid & (cmd >= 1)
+
+    def by_cell(cell: np.ndarray, cells: int, name: str) -> None:
+        counts = np.array([int((used & (cell == b)).sum()) for b in range(cells)])
+        out[f"count_by_{name}"] = counts
+        out[f"along_by_{name}"] = np.array([along[used & (cell == b)].mean() if counts[b]
+                                            else np.nan for b in range(cells)])
+        out[f"along_std_by_{name}"] = np.array([along[used & (cell == b)].std() if counts[b]
+                                                else np.nan for b in range(cells)])
+
     if freq is not None:
         freq = np.asarray(freq, dtype=np.float64)
         if len(freq) != n:
             raise ValueError("motion_statistics: freq must have one entry per row")
-        c = t - drift_lag
-        valid = ok & (c >= 0)
-        valid[valid] &= episode[c[valid]] == episode[t[valid]]
-        cc = np.clip(c, 0, None)
-        cmd = np.where(valid, piezo[cc], 0)
-        unit = np.vstack([np.zeros(2), dirs])
-        along = dx * unit[np.clip(cmd, 0, n_pzt), 0] + dy * unit[np.clip(cmd, 0, n_pzt), 1]
-        band = np.digitize(freq[cc], FREQ_BANDS_HZ[1:-1])
-        nb = len(FREQ_BANDS_HZ) - 1
-        used = valid & (cmd >= 1)
-        counts = np.array([int((used & (band == b)).sum()) for b in range(nb)])
-        out["count_by_band"] = counts
-        out["along_by_band"] = np.array([along[used & (band == b)].mean() if counts[b] else
-                                         np.nan for b in range(nb)])
-        out["along_std_by_band"] = np.array([along[used & (band == b)].std() if counts[b] else
-                                             np.nan for b in range(nb)])
+        by_cell(np.digitize(freq[cc], FREQ_BANDS_HZ[1:-1]), len(FREQ_BANDS_HZ) - 1, "band")
+    if vpp is not None and radius_px is not None:
+        vpp, radius_px = np.asarray(vpp, np.float64), np.asarray(radius_px, np.float64)
+        if len(vpp) != n or len(radius_px) != n:
+            raise ValueError("motion_statistics: vpp and radius_px need one entry per row")
+        nr = len(RADIUS_BANDS_PX) - 1
+        cell = (np.digitize(vpp[cc], VPP_BANDS[1:-1]) * nr
+                + np.digitize(radius_px[cc], RADIUS_BANDS_PX[1:-1]))
+        by_cell(cell, (len(VPP_BANDS) - 1) * nr, "drive")
     return out
 
 
@@ -479,7 +503,8 @@ def log_statistics(log: BenchLog, layout: Layout | None = None, **kw) -> dict:
     if layout is not None:
         r = blob_radius_px(log, PhysicsConfig(), layout.um_per_px)
         kw["open_frames"] = open_channel(layout, log.x, log.y, r)
-    return motion_statistics(log.x, log.y, log.piezo, log.start, freq=log.freq, **kw)
+    return motion_statistics(log.x, log.y, log.piezo, log.start, freq=log.freq, vpp=log.vpp,
+                             radius_px=log.radius_px, **kw)
 
 
 def _rel(s: float, r: float, floor: float) -> float:
@@ -635,7 +660,8 @@ def sim_statistics(log: BenchLog, layout: Layout, cfg: PhysicsConfig, seed: int 
     n = len(reps)
     return motion_statistics(xs, ys, np.tile(log.piezo, n), np.tile(log.start, n),
                              n_pzt=cfg.n_pzt, freq=np.tile(log.freq, n),
-                             open_frames=open_channel(layout, xs, ys, np.tile(r, n)))
+                             open_frames=open_channel(layout, xs, ys, np.tile(r, n)),
+                             vpp=np.tile(log.vpp, n), radius_px=np.tile(r, n))
 
 
 def _repeats_for(log: BenchLog, frames: int = 8000) -> int:
@@ -842,8 +868,10 @@ def fit_steps(factors: Sequence[str] = DEFAULT_FACTORS, quick: bool = False) -> 
 
 
 def _band_loss(sim: dict, real: dict, drive: float = 1.0,
-               elasticity: float = DRIFT_ELASTICITY) -> tuple[float, float, int]:
-    """(score, drive multiplier, bands used) of the along-drift by frequency band.
+               elasticity: float = DRIFT_ELASTICITY, cells: str = "band"
+               ) -> tuple[float, float, int]:
+    """(score, drive multiplier, bands used) of the along-drift by frequency band (or by
+    the cells ``along_by_{cells}`` of :func:`motion_statistics`, e.g. ``"drive"``).
 
     Each band with ``BAND_MIN_FRAMES`` frames gives the log ratio real / simulated of its
     mean drift along the commanded PZT, weighted by the inverse variance of that ratio
@@ -853,14 +881,16 @@ def _band_loss(sim: dict, real: dict, drive: float = 1.0,
     squared residual plus that prior term. One band is enough: the prior then decides how
     much of a mismatch is a drive and how much a resonance (see :func:`_fit_resonance`).
     """
-    n = np.asarray(real["count_by_band"], dtype=np.float64)
-    r, s = real["along_by_band"], sim["along_by_band"]
+    if f"along_by_{cells}" not in real or f"along_by_{cells}" not in sim:
+        return 0.0, 1.0, 0
+    n = np.asarray(real[f"count_by_{cells}"], dtype=np.float64)
+    r, s = real[f"along_by_{cells}"], sim[f"along_by_{cells}"]
     ok = (n >= BAND_MIN_FRAMES) & np.isfinite(r) & np.isfinite(s) & (r > 0.05) & (s > 0.05)
     if not ok.any():
         return 0.0, 1.0, 0
-    ns = np.asarray(sim["count_by_band"], dtype=np.float64)[ok]
-    var = (real["along_std_by_band"][ok] ** 2 / (n[ok] * r[ok] ** 2)
-           + sim["along_std_by_band"][ok] ** 2 / (np.maximum(ns, 1) * s[ok] ** 2))
+    ns = np.asarray(sim[f"count_by_{cells}"], dtype=np.float64)[ok]
+    var = (real[f"along_std_by_{cells}"][ok] ** 2 / (n[ok] * r[ok] ** 2)
+           + sim[f"along_std_by_{cells}"][ok] ** 2 / (np.maximum(ns, 1) * s[ok] ** 2))
     # Frames hold one command for several frames: ~BAND_FRAMES_PER_SAMPLE per independent one.
     w = 1.0 / np.maximum(var * BAND_FRAMES_PER_SAMPLE, 1e-6)
     lr = np.log(r[ok] / s[ok])
@@ -899,10 +929,10 @@ def _fit_resonance(f: SessionFactors, stats: Callable[[SessionFactors], dict], r
 
 # ----------------------------------------------------------------------------- shared fit
 def command_factor(log: BenchLog, cfg: PhysicsConfig, lag: int = DRIFT_LAG) -> np.ndarray:
-    """Mean open-space drive factor ``(Vpp/vpp_ref)^2 S(f)`` per PZT over the frames that
+    """Mean open-space drive factor ``vpp_factor(Vpp) S(f)`` per PZT over the frames that
     :func:`motion_statistics` attributes to it at ``lag`` (the factor the gain is scaled by)."""
     resp = {f: float(resonance_response(f, cfg)) for f in np.unique(np.round(log.freq, -3))}
-    k = np.array([resp[f] for f in np.round(log.freq, -3)]) * (log.vpp / cfg.vpp_ref) ** 2
+    k = np.array([resp[f] for f in np.round(log.freq, -3)]) * vpp_factor(log.vpp, cfg)
     episode = np.cumsum(log.start)
     t = np.arange(len(log) - 1)
     c = t - lag
@@ -1023,6 +1053,53 @@ def _round_cfg(cfg: PhysicsConfig) -> PhysicsConfig:
                             bubble_radius_um=round(float(cfg.bubble_radius_um), 4))
 
 
+def fit_drive_law(logs: Sequence[BenchLog], layout: Layout, base: PhysicsConfig,
+                  laws: Sequence[tuple[float, float]] = DRIVE_LAW_GRID, seed: int = 0,
+                  fraction: float = 0.2, record: list | None = None,
+                  log: Callable[[str], None] | None = None) -> PhysicsConfig:
+    """The drive law ``push ~ (Vpp / vpp_ref)^p (R / radius_ref)^q`` (``p`` above
+    ``vpp_ref``, see :func:`~microdreamer.physics.vpp_factor`) under which a session's
+    factors stay the same along the run: ``base`` with the ``(vpp_exponent,
+    size_exponent)`` of ``laws`` that scores best.
+
+    Each law is scored on every log by the check a lab relies on: ``SHORT_LOG_FACTORS``
+    fitted on the log's first ``fraction`` of rows predict its remaining rows; the score
+    is the sum of the displacement median, p90 and drift errors there, over the logs (a
+    cross-validation inside the logs given, so a held-out session stays unseen). The
+    shared gains are refitted under each law first (:func:`fit_gains`, every log with unit
+    factors): a law changes how much each PZT's frames are pushed.
+
+    Why it is needed: on the lab's bench the push does not grow as ``Vpp^2`` with a drift
+    linear in the swarm's size. The lab raised Vpp from 10 to 14 V as the swarm grew (Vpp
+    and blob radius correlate at 0.8-0.9 in two of its runs), and at 14 V the big swarm
+    moved no faster than the small one at 10 V. Under ``Vpp^2 R`` a session's drive fitted
+    on the first 20% of a run was half the one fitted on the rest (0.58 against 1.12), so
+    a short head could not predict the rest. The fit of the along-drift per Vpp x radius
+    cell picks the opposite law: the logged blob looks larger in open channel and smaller
+    against a wall, and a size law stands in for the walls there; it does not transfer
+    along a run. ``record`` (a list) receives each law's score."""
+    say = log or (lambda s: None)
+    best = None
+    real = log_statistics(concat(logs), layout)
+    unit = [SessionFactors(pzt=(1.0,) * base.n_pzt) for _ in logs]
+    for p, q in laws:
+        cfg = base.with_updates(vpp_exponent=float(p), size_exponent=float(q))
+        cfg, _, _ = fit_gains(logs, layout, cfg, unit, real, iterations=2, seed=seed)
+        score = 0.0
+        for lg in logs:
+            head, rest = lg.split(fraction=fraction)
+            f = fit_session(head, layout, cfg, SHORT_LOG_FACTORS, seed, repeats=2, quick=True)
+            _, _, err = evaluate(rest, layout, f.apply(cfg), seed + 1)
+            score += (err["displacement_median_interp_rel_err"]
+                      + err["displacement_p90_rel_err"] + err["drift_rel_err"])
+        say(f"  drive law Vpp^{p:g} R^{q:g}: head-to-rest score {score:.3f}")
+        if record is not None:
+            record.append({"vpp_exponent": p, "size_exponent": q, "score": score})
+        if best is None or score < best[0]:
+            best = (score, cfg)
+    return best[1]
+
+
 @dataclass
 class SharedFit:
     """The result of :func:`fit_shared`: the shared physics, the factors of each fitted
@@ -1037,7 +1114,8 @@ def fit_shared(logs: Sequence[BenchLog], layout: Layout, base: PhysicsConfig | N
                factors: Sequence[str] = DEFAULT_FACTORS, rounds: int = 2,
                latencies: Sequence[int] | None = None, seed: int = 0, quick: bool = False,
                log: Callable[[str], None] | None = None,
-               on_step: Callable[[dict], None] | None = None) -> SharedFit:
+               on_step: Callable[[dict], None] | None = None,
+               drive_laws: Sequence[tuple[float, float]] | None = None) -> SharedFit:
     """Fit the shared physics on several sessions, each with its own factors.
 
     Alternates ``rounds`` times: the session factors of each log (:func:`fit_session`, on
@@ -1045,9 +1123,10 @@ def fit_shared(logs: Sequence[BenchLog], layout: Layout, base: PhysicsConfig | N
     (:func:`normalize_factors`), then the shared gains and bias on the pooled open-channel
     drift with every session replayed with its factors (:func:`fit_gains`). The latency
     (``latencies``; default: keep ``base``'s) is chosen on the first round by the pooled
-    drift lag profile. The shared noise tail (``noise_dof``) is searched on a small grid
-    with the factors held. ``log`` receives progress lines and ``on_step`` every session
-    fit's searched points (:func:`shared_fit_steps` says about how many).
+    drift lag profile, the drive law (``drive_laws``, :func:`fit_drive_law`; default: keep
+    ``base``'s) before everything else. The shared noise tail (``noise_dof``) is searched
+    on a small grid with the factors held. ``log`` receives progress lines and ``on_step``
+    every session fit's searched points (:func:`shared_fit_steps` says about how many).
     """
     say = log or (lambda s: None)
     cfg = base or PhysicsConfig()
@@ -1056,6 +1135,9 @@ def fit_shared(logs: Sequence[BenchLog], layout: Layout, base: PhysicsConfig | N
     real = log_statistics(concat(logs), layout)
     reals = [log_statistics(lg, layout) for lg in logs]
     record: dict = {"rounds": []}
+    if drive_laws:
+        cfg = fit_drive_law(logs, layout, cfg, drive_laws, seed,
+                            record=record.setdefault("drive_law_search", []), log=say)
     for rnd in range(rounds):
         t0 = time.time()
         fac = [fit_session(lg, layout, cfg, factors, seed, real=r, start=f,
@@ -1131,7 +1213,8 @@ def heldout_check(logs: Sequence[BenchLog], layout: Layout, index: int,
                   fraction: float = 0.2, seed: int = 0, quick: bool = False,
                   log: Callable[[str], None] | None = None, episodes_too: bool = False,
                   head_factors: Sequence[str] = SHORT_LOG_FACTORS,
-                  on_step: Callable[[dict], None] | None = None) -> dict:
+                  on_step: Callable[[dict], None] | None = None,
+                  drive_laws: Sequence[tuple[float, float]] | None = None) -> dict:
     """Leave-one-session-out: fit the shared physics (with ``factors`` per training session)
     on every log but ``logs[index]``, fit only that log's ``head_factors`` on its first
     ``fraction`` of rows, and predict the
@@ -1144,7 +1227,7 @@ def heldout_check(logs: Sequence[BenchLog], layout: Layout, index: int,
     train = [lg for i, lg in enumerate(logs) if i != index]
     held = logs[index]
     fit = fit_shared(train, layout, base, factors, rounds=1 if quick else 2, seed=seed,
-                     quick=quick, log=log, on_step=on_step)
+                     quick=quick, log=log, on_step=on_step, drive_laws=drive_laws)
     head, rest = held.split(fraction=fraction)
     f = fit_session(head, layout, fit.physics, head_factors, seed, quick=quick,
                     repeats=2 if quick else None, on_step=on_step)
@@ -1158,8 +1241,11 @@ def heldout_check(logs: Sequence[BenchLog], layout: Layout, index: int,
            "head_factors": list(head_factors),
            "train_factors": [g.as_dict() for g in fit.factors],
            "shared_physics": physics_params(fit.physics),
+           "drive_law": {"vpp_exponent": fit.physics.vpp_exponent,
+                         "size_exponent": fit.physics.size_exponent},
            "errors": err, "errors_shared_only": err_shared,
-           "errors_real_head_vs_rest": err_head}
+           "errors_real_head_vs_rest": err_head,
+           "sampling_floor": sampling_floor(rest, layout, seed=seed)}
     if episodes_too:
         every = max(2, int(round(1 / fraction)))
         part, others = held.episode_split(every)
@@ -1170,6 +1256,35 @@ def heldout_check(logs: Sequence[BenchLog], layout: Layout, index: int,
                                  "check_rows": len(others), "factors": g.as_dict(),
                                  "errors": err_ep}
     return out
+
+
+def sampling_floor(log: BenchLog, layout: Layout | None = None, resamples: int = 20,
+                   seed: int = 0) -> dict:
+    """How far a log's statistics move by chance: the mean relative errors (the headline
+    definitions of :func:`relative_errors`) of episode-bootstrap resamples of ``log``
+    against the log itself.
+
+    A simulator that predicted the session's expected statistics exactly would still show
+    about these errors against the one recorded sample, so they are the floor under any
+    held-out check on ``log``: the frames of one command are correlated (a command is held
+    ~8 frames, an episode stays in one part of the chip), and a PZT's mean drift over a few
+    hundred frames is uncertain by tens of percent. Returns ``{key: mean}`` for the
+    displacement median (interpolated), p90 and the drift, plus ``resamples``."""
+    real = log_statistics(log, layout)
+    episode = np.cumsum(log.start) - 1
+    rows_of = np.split(np.arange(len(log)), np.flatnonzero(log.start)[1:])
+    rng = np.random.default_rng(seed)
+    keys = ("displacement_median_interp_rel_err", "displacement_p90_rel_err", "drift_rel_err")
+    errs = {k: [] for k in keys}
+    for _ in range(resamples):
+        pick = rng.integers(0, episode[-1] + 1, size=episode[-1] + 1)
+        rows = np.concatenate([rows_of[i] for i in pick])
+        sub = log.subset(rows)
+        sub.start = np.r_[True, np.diff(rows) != 1]  # every drawn episode starts anew
+        err = relative_errors(log_statistics(sub, layout), real)
+        for k in keys:
+            errs[k].append(err[k])
+    return {**{k: float(np.mean(v)) for k, v in errs.items()}, "resamples": resamples}
 
 
 def explain_sessions(logs: Sequence[BenchLog], layout: Layout, shared: PhysicsConfig,

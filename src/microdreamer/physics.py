@@ -11,12 +11,20 @@ Model (sources in ``PHYSICS.md`` of the project notes):
   ``sigma ~ 4 pi R0^2 / [((f0/f)^2 - 1)^2 + delta^2]`` (Ainslie & Leighton, JASA 126, 2163,
   2009), ``f0`` the Minnaert frequency ``f0 = 3.28 / R0[m]`` Hz for air in water. A cluster
   averages the response over a log-normal size distribution. The net effect of PZT *i* is a
-  drift velocity ``gain[i] * (Vpp / vpp_ref)^2 * S(f) / S(f_ref)``, where ``gain[i]`` is a
+  drift velocity ``gain[i] * V(Vpp) * S(f) / S(f_ref)``, where ``gain[i]`` is a
   2-vector per PZT fitted to the lab's bench logs (not an ideal unit vector: the real
   axes are anisotropic) and a persistent ``bias`` velocity (left/right PZTs also push +y on
   the bench) is added in proportion to the total drive factor, so it scales with power.
-* Size. The force on the cluster grows with its projected area (R^2) and the Stokes drag
-  with R (``6 pi mu R v``), so the drift speed scales as ``R / radius_ref``.
+  Linear acoustics gives ``V = (Vpp / vpp_ref)^2``; on the lab's bench the push grows far
+  more slowly between 10 and 14 V (saturation of the transducer and of the bubbles'
+  oscillation, shielding inside a dense cluster), so above ``vpp_ref`` it is
+  ``(Vpp / vpp_ref)^p`` with ``p = vpp_exponent`` fitted to the logs together with the
+  size law below (:func:`vpp_factor`, ``calibration.fit_drive_law``).
+* Size. For a single bubble layer the force grows with the projected area (R^2) and the
+  Stokes drag with R (``6 pi mu R v``), so the drift speed would scale as
+  ``(R / radius_ref)^q`` with ``q = 1`` (``size_exponent``). The lab's logs show no such
+  growth once walls are accounted for (the logged blob looks larger in open channel and
+  smaller where the swarm is squeezed against a wall), so ``q`` is fitted as well.
 * Overdamped motion (particle Reynolds number << 1): velocity = force / drag, no inertia.
   Near a wall the mobility drops: Faxen's series for motion parallel to the wall and
   Brenner's result (in the Bevan & Prieve 2000 approximation) for motion normal to it.
@@ -85,6 +93,7 @@ class PhysicsConfig:
     bias_um_s: tuple = tuple(BENCH_BIAS_UM_S)
     pzt_gain_jitter: float = 0.0      # relative random gain per PZT (domain randomisation)
     vpp_ref: float = 10.0
+    vpp_exponent: float = 2.0         # push ~ (Vpp / vpp_ref)^this above vpp_ref (vpp_factor)
     vpp_range: tuple = (6.0, 14.0)
     freq_ref_hz: float = 2.5e6
     freq_range_hz: tuple = (2.1e6, 2.9e6)
@@ -93,6 +102,7 @@ class PhysicsConfig:
     damping: float = 0.2              # total damping constant delta
     radius_um: float = 15.0           # initial swarm radius
     radius_ref_um: float = 15.0       # radius at which gain applies
+    size_exponent: float = 1.0        # drift ~ (radius / radius_ref)^this (1: force R^2, drag R)
     radius_min_um: float = 6.0        # the episode ends below this (Algorithm 2)
     radius_max_um: float = 30.0
     shrink_on_collision: float = 0.97
@@ -277,6 +287,16 @@ class Randomization:
             flow_speed_um_s=cfg.flow_speed_um_s * (1 + self.flow * rng.uniform(-1, 1)),
             radius_um=cfg.radius_um * (1 + self.radius * rng.uniform(-1, 1)),
         )
+
+
+def vpp_factor(vpp: np.ndarray | float, cfg: PhysicsConfig) -> np.ndarray | float:
+    """The push's voltage factor: ``(Vpp / vpp_ref)^2`` up to ``vpp_ref`` (linear acoustics:
+    force ~ pressure^2 ~ Vpp^2) and ``(Vpp / vpp_ref)^vpp_exponent`` above it, where the
+    lab's bench saturates. The lab's logs span 10-14 V (``vpp_ref`` = 10), so the exponent
+    above is fitted and the square below is the textbook law, not a fit."""
+    r = np.asarray(vpp, dtype=np.float64) / cfg.vpp_ref
+    out = np.where(r <= 1.0, r * r, np.power(np.maximum(r, 1.0), cfg.vpp_exponent))
+    return float(out) if out.ndim == 0 else out
 
 
 def minnaert_frequency_hz(radius_um: np.ndarray | float) -> np.ndarray | float:
@@ -475,14 +495,14 @@ class SwarmPhysics:
         if base is None:
             cfg = self.cfg
             on = np.flatnonzero(drive[:, 1] > 0)
-            k = np.array([(drive[i, 1] / cfg.vpp_ref) ** 2 * self.response(drive[i, 0])
+            k = np.array([vpp_factor(drive[i, 1], cfg) * self.response(drive[i, 0])
                           for i in on])
             v = (k[:, None] * self.gain_px[on]).sum(0) + k.sum() * self.bias_px if len(on) \
                 else np.zeros(2)
             base = (float(v[0]), float(v[1]))
             if len(self._velocity_cache) < 4096:
                 self._velocity_cache[key] = base
-        size = radius_um / self.cfg.radius_ref_um
+        size = (radius_um / self.cfg.radius_ref_um) ** self.cfg.size_exponent
         return base[0] * size, base[1] * size
 
     def _noise_sample(self) -> tuple[float, float, float]:
