@@ -58,7 +58,7 @@ TASKS: dict[str, dict[str, Any]] = {
                             budget=32000)
        for name, file in (("maze_1", "maze_1"), ("maze_2", "maze_2"),
                           ("4_squares", "4_squares"),
-                          ("racetrack", "default_mask_racetrack"),
+                          ("racetrack", "default_mask_racetrack_segmented"),
                           ("vascular", "default_segmentation_vascular_large"))},
     "cartpole": dict(env="CartPole-v1", env_kwargs={}, budget=32000, goal=("return", 475.0)),
     "pendulum": dict(env="Pendulum-v1", env_kwargs={}, budget=32000, goal=("return", -200.0)),

@@ -1,4 +1,5 @@
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -128,3 +129,17 @@ def test_unreadable_file_error(tmp_path):
         L.from_mask(bad)
     with pytest.raises(LayoutError, match="does not exist"):
         L.from_mask(tmp_path / "missing.png")
+
+
+def test_a_photo_given_as_mask_warns():
+    """A mid-grey image (a microscope photo) still loads, but with a warning that names the
+    fix; a black/white mask loads silently."""
+    mask = np.zeros((60, 60), np.uint8)
+    mask[10:50, 10:50] = 255
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        L.from_mask(mask, robot_radius_um=3)
+    photo = np.clip(mask.astype(np.int16) * 0.6 + 60 + np.arange(60) % 7, 0, 255).astype(np.uint8)
+    with pytest.warns(UserWarning, match="a photo, not a channel mask.*microdreamer segment"):
+        L.from_mask(photo, robot_radius_um=3)
+    assert L.mask_problem(np.stack([mask, mask, mask * 0], axis=2)).startswith("a colour")

@@ -18,6 +18,7 @@ import pytest
 
 import microdreamer  # noqa: F401  (registers the ids)
 from microdreamer.baselines import GeodesicPlanner, run_planner
+from microdreamer.layouts import mask_problem
 from microdreamer.registration import ENV_IDS
 
 EPISODES, SEED, GOAL = 40, 0, 0.95
@@ -31,24 +32,9 @@ ENVS += [("microdreamer/Maze-v0", {"layout_kwargs": {"cells": n}}) for n in (2, 
 
 
 def channel_mask_problem(path: Path) -> str | None:
-    """Why a PNG is not a binary channel mask (None if it is one).
-
-    ``FromMask-v0`` thresholds any image at 127, so a microscope photo or a coloured
-    overlay loads without an error but does not describe the chip's channels.
-    """
+    """Why a PNG is not a binary channel mask (None if it is one)."""
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        return "not readable as an image"
-    if image.ndim == 3:
-        colour = image[..., :3]
-        if (colour != colour[..., :1]).any():
-            return "a colour image (a segmentation overlay?), not a black/white mask"
-        image = colour[..., 0]
-    binary = np.isin(image, (0, 255)).mean()
-    if binary < 0.99:
-        return (f"{len(np.unique(image))} grey levels ({100 * (1 - binary):.0f}% of the pixels "
-                "neither black nor white): a photo, not a channel mask")
-    return None
+    return "not readable as an image" if image is None else mask_problem(image)
 
 
 def check(env: gym.Env, what: str) -> None:

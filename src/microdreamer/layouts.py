@@ -16,6 +16,7 @@ user-drawn PNG or NumPy mask (free space white).
 from __future__ import annotations
 
 import math
+import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -569,6 +570,28 @@ def channel(kind: str = "straight", width_um: float = 80.0, length_um: float = 4
                   inlet=_edge_ports(mask, "left"), outlet=_edge_ports(mask, "right"))
 
 
+PHOTO_GRAY_FRACTION = 0.05  # a mask has at most this share of pixels neither black nor white
+
+
+def mask_problem(image: np.ndarray) -> str | None:
+    """Why an image is not a black/white channel mask (None if it is one): a colour image
+    (a segmentation overlay?) or one with more than ``PHOTO_GRAY_FRACTION`` of its pixels
+    neither black nor white (a microscope photo). Boolean and 0/1 arrays are masks."""
+    image = np.asarray(image)
+    if image.dtype == bool or image.size == 0 or image.max() <= 1:
+        return None
+    if image.ndim == 3:
+        colour = image[..., :3]
+        if (colour != colour[..., :1]).any():
+            return "a colour image (a segmentation overlay?), not a black/white mask"
+        image = colour[..., 0]
+    gray = 1.0 - float(np.isin(image, (0, 255)).mean())
+    if gray > PHOTO_GRAY_FRACTION:
+        return (f"{len(np.unique(image))} grey levels ({gray:.0%} of the pixels neither black "
+                "nor white): a photo, not a channel mask")
+    return None
+
+
 def from_mask(path: str | Path | np.ndarray, um_per_px: float = 1.0,
               starts: np.ndarray | None = None, targets: np.ndarray | None = None,
               robot_radius_um: float = 15.0, inlet: str | None = None,
@@ -582,6 +605,9 @@ def from_mask(path: str | Path | np.ndarray, um_per_px: float = 1.0,
     picks among them, or samples targets around the robot). ``max_side_px`` downsamples
     large masks for speed, adjusting ``um_per_px`` (None keeps the resolution).
     ``inlet``/``outlet`` name image edges (left/right/top/bottom) for flow.
+
+    Warns (``UserWarning``) when the image is not black and white (:func:`mask_problem`):
+    a photo given where a mask belongs (``microdreamer segment`` makes one).
 
     Raises:
         LayoutError: unreadable file, empty mask, no region large enough for the robot,
@@ -617,6 +643,12 @@ def from_mask(path: str | Path | np.ndarray, um_per_px: float = 1.0,
         raw = raw.mean(axis=2)
     if raw.ndim != 2 or raw.size == 0:
         raise LayoutError(f"mask '{name}' must be a 2-D image, got shape {raw.shape}")
+    problem = mask_problem(raw)
+    if problem is not None:
+        # Thresholding a photo at 127 gives a chip that has nothing to do with the channel.
+        warnings.warn(f"mask '{name}' is {problem}; thresholding it at 127 will not find the "
+                      "channel. Segment it first: microdreamer segment PHOTO -o layout.npz",
+                      UserWarning, stacklevel=2)
     mask = raw > 127 if raw.dtype != bool and raw.max() > 1 else raw.astype(bool)
     if not mask.any():
         raise LayoutError(f"mask '{name}' has no free space: free channel must be white "
