@@ -210,7 +210,7 @@ def test_session_fit_recovers_known_factors(chamber):
     slower drive and the larger noise, not stay at 1."""
     base = PhysicsConfig()
     truth = cal.SessionFactors(drive=0.55, noise=1.6)
-    log = _sweep_log(chamber, truth.apply(base), 3000, seed=1)
+    log = _sweep_log(chamber, truth.apply(base), 6000, seed=1)
     steps = []
     f = cal.fit_session(log, chamber, base, ("drive", "noise"), seed=3, repeats=1,
                         on_step=steps.append)
@@ -232,9 +232,14 @@ def test_shared_fit_and_heldout_progress_counts(chamber):
                    on_step=steps.append)
     assert len(steps) == cal.shared_fit_steps(2, factors, rounds=1, quick=True) > 0
     steps.clear()
-    cal.heldout_check(logs, chamber, 0, base, factors, quick=True, head_factors=("drive",),
-                      on_step=steps.append)
+    h = cal.heldout_check(logs, chamber, 0, base, factors, quick=True, head_factors=("drive",),
+                          on_step=steps.append, drive_laws=((2.0, 1.0), (0.5, 0.0)))
     assert len(steps) == cal.heldout_steps(3, factors, ("drive",), quick=True)
+    # The law is chosen among the candidates on the training sessions, and the held-out
+    # rest's own sampling noise is reported beside its errors.
+    assert (h["drive_law"]["vpp_exponent"], h["drive_law"]["size_exponent"]) in (
+        (2.0, 1.0), (0.5, 0.0))
+    assert 0 < h["sampling_floor"]["drift_rel_err"] < 1
 
 
 @pytest.fixture(scope="module")

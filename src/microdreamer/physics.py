@@ -70,13 +70,14 @@ BENCH_DIRECTIONS_4 = BENCH_DIRECTIONS[:4]
 # (PHYSICS.md), so ~2 um per px; the vascular channels are then ~95 um wide.
 BENCH_UM_PER_PX = 2.0
 
-# Fitted by benchmarks/calibration.py to the lab's two bench runs (vascular chip at
-# BENCH_UM_PER_PX, 33 fps): drift velocity per PZT (um/s) at the reference drive, and
-# the common bias.
-BENCH_GAIN_UM_S = np.array([[254.9, 1322.9], [599.3, -164.5], [-276.8, -131.8],
-                            [153.9, -410.3], [441.0, 189.1], [-513.9, 854.3],
-                            [257.5, -378.9], [-893.5, -1254.6]])
-BENCH_BIAS_UM_S = np.array([-104.7, 183.3])
+# Fitted by benchmarks/calibration.py (calibration.fit_shared with the drive-law search) to
+# the lab's three bench sessions of 2024-04-24 (vascular chip at BENCH_UM_PER_PX, 33 fps),
+# each with its own session factors: drift velocity per PZT (um/s) at the reference drive,
+# and the common bias.
+BENCH_GAIN_UM_S = np.array([[226.5, 1256.9], [513.3, -153.7], [-189.6, -106.1],
+                            [153.4, -303.5], [292.8, 4.0], [-406.0, 837.1],
+                            [243.9, -319.8], [-850.2, -1210.9]])
+BENCH_BIAS_UM_S = np.array([-128.4, 164.3])
 
 
 @dataclass
@@ -93,22 +94,22 @@ class PhysicsConfig:
     bias_um_s: tuple = tuple(BENCH_BIAS_UM_S)
     pzt_gain_jitter: float = 0.0      # relative random gain per PZT (domain randomisation)
     vpp_ref: float = 10.0
-    vpp_exponent: float = 2.0         # push ~ (Vpp / vpp_ref)^this above vpp_ref (vpp_factor)
+    vpp_exponent: float = 0.5         # push ~ (Vpp / vpp_ref)^this above vpp_ref (vpp_factor)
     vpp_range: tuple = (6.0, 14.0)
     freq_ref_hz: float = 2.5e6
     freq_range_hz: tuple = (2.1e6, 2.9e6)
-    bubble_radius_um: float = 1.3     # median radius of the cluster's bubbles (f0 ~ 2.5 MHz)
+    bubble_radius_um: float = 1.244   # median radius of the cluster's bubbles (f0 ~ 2.6 MHz)
     bubble_radius_spread: float = 0.25  # log-normal sigma of bubble radii
     damping: float = 0.2              # total damping constant delta
     radius_um: float = 15.0           # initial swarm radius
     radius_ref_um: float = 15.0       # radius at which gain applies
-    size_exponent: float = 1.0        # drift ~ (radius / radius_ref)^this (1: force R^2, drag R)
+    size_exponent: float = 0.5        # drift ~ (radius / radius_ref)^this (fitted; 1: R^2 / R)
     radius_min_um: float = 6.0        # the episode ends below this (Algorithm 2)
     radius_max_um: float = 30.0
     shrink_on_collision: float = 0.97
     aggregation_rate: float = 0.01    # relative radius growth per second by aggregation
-    noise_um: float = 0.297           # scale of the per-frame Student-t random displacement
-    noise_dof: float = 1.0            # degrees of freedom (heavy tail)
+    noise_um: float = 0.2098          # scale of the per-frame Student-t random displacement
+    noise_dof: float = 0.85           # degrees of freedom (heavy tail)
     noise_clip_um: float = 60.0       # no single frame jumps farther than this
     burst_shape: float = 0.7          # Gamma shape k of the per-frame push factor (0: steady)
     latency_frames: int = 5
@@ -191,21 +192,22 @@ class Randomization:
     ============ ============= ============= ============= ============ ==============
     factor        191451        203652        201505        extremes     default range
     ============ ============= ============= ============= ============ ==============
-    drive         0.86 / 1.30   1.36 / 1.83   0.66 / 0.81   0.66-1.83    0.53-2.30
-    resonance     0.77 / 0.77   1.00 / 1.08   0.69 / 0.56   0.56-1.08    0.45-1.35
-    noise         1.00 / 1.00   0.84 / 0.84   0.42 / 0.71   0.42-1.00    0.34-1.25
-    pzt (min-max) 0.67-1.77     0.51-1.83     0.50-1.78     0.50-1.83    0.40-2.30
+    drive         1.34 / 1.78   1.08 / 1.36   0.94 / 0.96   0.94-1.78    0.75-2.25
+    resonance     0.93 / 0.77   1.17 / 1.17   0.93 / 0.77   0.77-1.17    0.6-1.5
+    noise         0.84 / 0.84   0.84 / 0.84   0.42 / 0.84   0.42-0.84    0.33-1.05
+    pzt (min-max) 0.61-2.14     0.54-1.85     0.45-1.50     0.45-2.14    0.35-2.7
     ============ ============= ============= ============= ============ ==============
 
     (whole session / every 4th episode; pzt: the extremes of both fits). Each range is the
     extremes widened by a factor 1.25 on both sides (a chosen 25% margin: three sessions
-    are few, and a session's factors move by up to 35% between the two fits above). The
-    burst shape is not a session factor: fitting it lowered one session's errors and
-    raised another's (``explain`` in the benchmark), so ``burst`` stays (1, 1). The remaining
-    spreads are not fitted to the logs: the gain rotation (15 deg) and the flow (30%) and
-    initial radius (20%) spreads are kept from the earlier defaults; the old ``gain``
-    (25%), ``noise`` (30%), ``bias_um_s`` (8 um/s) and ``resonance`` (10%) spreads are
-    replaced by the fitted ranges above.
+    are few, and a session's factors move by up to 35% between the two fits above;
+    rounded outwards). The burst shape is not a session factor: fitting it lowered one
+    session's errors and raised another's (``explain`` in the benchmark), so ``burst``
+    stays (1, 1). The remaining spreads are not fitted to the logs: the gain rotation
+    (15 deg) and the flow (30%) and initial radius (20%) spreads are kept from the earlier
+    defaults; the old ``gain`` (25%), ``noise`` (30%), ``bias_um_s`` (8 um/s) and
+    ``resonance`` (10%) spreads are replaced by the fitted ranges above. Refit the table
+    whenever the default physics changes (``factors_on_defaults`` in the benchmark's JSON).
     """
 
     drive: tuple = (1.0, 1.0)
@@ -234,8 +236,8 @@ class Randomization:
     @classmethod
     def default(cls) -> Randomization:
         """Ranges that contain every fitted bench session with a margin (see the class doc)."""
-        return cls(drive=(0.53, 2.3), resonance_scale=(0.45, 1.35), noise_scale=(0.34, 1.25),
-                   pzt=(0.4, 2.3), gain_rotation_deg=15.0, flow=0.3, radius=0.2)
+        return cls(drive=(0.75, 2.25), resonance_scale=(0.6, 1.5), noise_scale=(0.33, 1.05),
+                   pzt=(0.35, 2.7), gain_rotation_deg=15.0, flow=0.3, radius=0.2)
 
     @staticmethod
     def apply_factors(cfg: PhysicsConfig, drive: float = 1.0, pzt=None, noise: float = 1.0,
