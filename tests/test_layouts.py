@@ -143,3 +143,15 @@ def test_a_photo_given_as_mask_warns():
     with pytest.warns(UserWarning, match="a photo, not a channel mask.*microdreamer segment"):
         L.from_mask(photo, robot_radius_um=3)
     assert L.mask_problem(np.stack([mask, mask, mask * 0], axis=2)).startswith("a colour")
+
+
+def test_distinct_mazes_differ_and_say_when_there_are_too_few():
+    from microdreamer.layouts import distinct_mazes, maze
+
+    seeds = distinct_mazes((3, 2), 3)
+    masks = {maze((3, 2), seed=s).mask.tobytes() for s in seeds}
+    assert len(seeds) == len(masks) == 3
+    more = distinct_mazes((3, 2), 1, avoid=seeds)
+    assert maze((3, 2), seed=more[0]).mask.tobytes() not in masks
+    with pytest.raises(ValueError, match="only 2 distinct"):
+        distinct_mazes(2, 3, max_seed=200)

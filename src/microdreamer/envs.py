@@ -3,6 +3,7 @@
 Registered ids (``import microdreamer`` registers them)::
 
     microdreamer/Maze-v0  Vascular-v0  Racetrack-v0  Aneurysm-v0  FlowChannel-v0  FromMask-v0
+    microdreamer/Family-v0  (layouts=[...]: a family of chips, one per episode)
 
 Each is :class:`MicroRobotEnv` with a layout generator and defaults; every option is a
 ``gymnasium.make`` keyword: ``layout_kwargs`` (generator parameters), ``seed`` via reset,
@@ -124,7 +125,8 @@ class MicroRobotEnv(gym.Env):
         self.actions = ActionMap(action_type, pc.n_pzt, drive_vpp, drive_freq_hz, pc.vpp_range,
                                  pc.freq_range_hz, amplitude_levels, frequency_levels,
                                  pc.exclusive)
-        self.layout = self._make_layout(layout, layout_kwargs or {})
+        self.layout_kwargs = dict(layout_kwargs or {})
+        self.layout = self._make_layout(layout, self.layout_kwargs)
         self.radius_px = self.physics_cfg.radius_um / self.layout.um_per_px
         self.layout.validate(self.radius_px)
         flow_on = self.physics_cfg.flow_speed_um_s != 0
@@ -321,3 +323,115 @@ def make_from_mask(path: str | None = None, **kwargs) -> MicroRobotEnv:
                          "space white, e.g. gymnasium.make('microdreamer/FromMask-v0', "
                          "path='chip.png', layout_kwargs={'um_per_px': 1.0})")
     return MicroRobotEnv(layout=str(path), **kwargs)
+
+
+class LayoutFamilyEnv(gym.Env):
+    """One env over a family of chips: each episode runs on one layout of the family.
+
+    The generalised model of the paper is trained on many channels at once. This env
+    holds one :class:`MicroRobotEnv` per layout (built once: their geodesic fields and
+    views are cached) and picks one per :meth:`reset`, uniformly with the reset's RNG
+    (``options={"layout": i}`` fixes it). Every member shares the observation and action
+    spaces (the 64x64 view and positions normalised by the layout's size make chips of
+    different sizes look alike), so one agent can act on all of them. ``info["layout"]``
+    names the episode's layout and ``info["layout_index"]`` its position in the family.
+
+    Attributes that the planner and the evaluation read (``layout``, ``state``,
+    ``target``, ``physics`` ...) are those of the current episode's env, :attr:`current`.
+
+    Args:
+        layouts: the family, each member a generator name (``"maze"``), a mask path, or a
+            dict of :class:`MicroRobotEnv` keywords for that member (``{"layout": "maze",
+            "layout_kwargs": {"cells": 3, "seed": 7}}``); at least one.
+        **shared: :class:`MicroRobotEnv` keywords for every member (a member's own dict
+            overrides them), e.g. ``max_steps``, ``randomize``, ``physics``.
+    """
+
+    metadata = MicroRobotEnv.metadata
+
+    def __init__(self, layouts: list | tuple | None = None, **shared: Any) -> None:
+        super().__init__()
+        if isinstance(layouts, str | dict) or not layouts:
+            raise ValueError("layouts must be a non-empty list of members (a generator name, "
+                             "a mask path or a dict of env keywords), e.g. layouts=[{'layout':"
+                             " 'maze', 'layout_kwargs': {'seed': 1}}, 'chip.png']")
+        self.members: list[MicroRobotEnv] = []
+        for i, spec in enumerate(layouts):
+            kwargs = dict(shared)
+            if isinstance(spec, dict):
+                kwargs.update(spec)
+            elif isinstance(spec, str | Layout):
+                kwargs["layout"] = spec
+            else:
+                raise ValueError(f"layouts[{i}] is {spec!r}: give a generator name, a mask "
+                                 "path or a dict of env keywords")
+            try:
+                self.members.append(MicroRobotEnv(**kwargs))
+            except (TypeError, ValueError) as err:
+                raise type(err)(f"layouts[{i}] ({spec!r}): {err}") from None
+        first = self.members[0]
+        for i, env in enumerate(self.members[1:], 1):
+            if env.observation_space != first.observation_space or \
+                    env.action_space != first.action_space:
+                raise ValueError(f"layouts[{i}] has other spaces than layouts[0] (obs "
+                                 f"{env.observation_space} vs {first.observation_space}, "
+                                 f"actions {env.action_space} vs {first.action_space}): give "
+                                 "every member the same action_type, n_pzt and obs_size")
+        self.observation_space = first.observation_space
+        self.action_space = first.action_space
+        self.render_mode = first.render_mode
+        #: one name per member: the layout's name, with its seed where it has one
+        self.labels = [env.layout.name + (f"-seed{env.layout_kwargs['seed']}"
+                                          if "seed" in env.layout_kwargs else "")
+                       for env in self.members]
+        self.index = 0
+
+    @property
+    def current(self) -> MicroRobotEnv:
+        """The env of the current (or, before the first reset, the first) episode."""
+        return self.members[self.index]
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        index = options.pop("layout", None)
+        if index is None:
+            index = int(self.np_random.integers(len(self.members)))
+        elif not 0 <= int(index) < len(self.members):
+            raise ValueError(f"options['layout']={index}: the family has layouts "
+                             f"0..{len(self.members) - 1}")
+        self.index = int(index)
+        # The member's RNG follows the family's, so a seeded reset replays the episode.
+        obs, info = self.current.reset(seed=int(self.np_random.integers(2**31)),
+                                       options=options)
+        return obs, self._tag(info)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.current.step(action)
+        return obs, reward, terminated, truncated, self._tag(info)
+
+    def _tag(self, info: dict) -> dict:
+        info.update(layout=self.labels[self.index], layout_index=self.index)
+        return info
+
+    def render(self, *args, **kwargs) -> np.ndarray:
+        return self.current.render(*args, **kwargs)
+
+    def config(self) -> dict[str, Any]:
+        """Every member's configuration, for run records."""
+        return {"family": [env.config() for env in self.members]}
+
+    def __getattr__(self, name: str) -> Any:
+        # Only reached for names the family itself does not have: the current member's.
+        if name.startswith("_") or name in ("members", "index", "labels"):
+            raise AttributeError(name)
+        return getattr(self.current, name)
+
+
+def simulated(env: gym.Env) -> MicroRobotEnv | None:
+    """The simulated chip behind ``env`` for the current episode (wrappers and a family
+    unwrapped), or None for other envs (the bench, standard Gymnasium tasks)."""
+    base = env.unwrapped
+    if isinstance(base, LayoutFamilyEnv):
+        return base.current
+    return base if isinstance(base, MicroRobotEnv) else None

@@ -15,7 +15,8 @@ Metrics (means over the episodes, with per-episode lists under ``per_episode``):
 * ``collisions``: wall collisions per episode (steps with ``info["collided"]``).
 * ``path_efficiency``: how much longer than the shortest way the swarm's path was, over
   the successful episodes (NaN if none, and for envs that are not a simulated
-  :class:`~microdreamer.envs.MicroRobotEnv`). See :func:`path_efficiency` for the exact
+  :class:`~microdreamer.envs.MicroRobotEnv` or a family of them). See
+  :func:`path_efficiency` for the exact
   definition: 1 is a shortest path, 2 a path twice as long.
 * ``length``: mean episode length (all episodes); ``episodes``: how many were run.
 """
@@ -29,7 +30,7 @@ from typing import Any, Protocol, runtime_checkable
 import gymnasium as gym
 import numpy as np
 
-from .envs import MicroRobotEnv
+from .envs import MicroRobotEnv, simulated
 
 MIN_SHORTEST_PX = 1.0  # below this the start already touches the target: no efficiency
 
@@ -114,9 +115,9 @@ def evaluate_policy(env: gym.Env, policy: Policy, episodes: int = 20, seed: int 
 
     Works with any Gymnasium env, wrapped or not, with Dict or array observations; the
     path efficiency needs the privileged state of a simulated ``MicroRobotEnv``
-    (``env.unwrapped``) and is NaN elsewhere. ``on_episode(success)`` is called after
-    each episode (a progress bar). ``record_frames`` keeps the first episode's frames
-    (the processed view, from reset to the last step) under ``frames``.
+    (:func:`~microdreamer.envs.simulated`) and is NaN elsewhere. ``on_episode(success)``
+    is called after each episode (a progress bar). ``record_frames`` keeps the first
+    episode's frames (the processed view, from reset to the last step) under ``frames``.
 
     Returns a dict of ``success_rate``, ``return``, ``steps_to_target``, ``collisions``,
     ``path_efficiency``, ``length`` and ``episodes``, plus ``per_episode`` (lists of
@@ -130,13 +131,13 @@ def evaluate_policy(env: gym.Env, policy: Policy, episodes: int = 20, seed: int 
             raise TypeError(f"policy {type(policy).__name__} has no {name}() method: a policy "
                             "needs reset(env, obs) and act(obs, env) (microdreamer.evaluation"
                             ".Policy)")
-    sim = env.unwrapped if isinstance(env.unwrapped, MicroRobotEnv) else None
     per: dict[str, list] = {k: [] for k in ("success", "return", "length", "collisions",
                                             "path_px", "shortest_px", "path_efficiency")}
     frames: list[np.ndarray] = []
     for ep in range(int(episodes)):
         obs, info = env.reset(seed=int(seed) + ep)
         policy.reset(env, obs)
+        sim = simulated(env)  # after reset: a family of chips changes it per episode
         tracker = _PathTracker(sim) if sim is not None else None
         record = record_frames and ep == 0
         if record and (f := _frame(obs, env)) is not None:

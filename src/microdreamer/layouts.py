@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -383,6 +384,25 @@ def maze(cells: int | tuple[int, int] = 4, corridor_um: float = 80.0, wall_um: f
                         for r in range(rows) for c in range(cols)], dtype=np.float32)
     targets = centres[-1:] if fixed_target else centres
     return Layout(mask, um_per_px, starts=centres, targets=targets, name=f"maze{cols}x{rows}")
+
+
+def distinct_mazes(cells: int | tuple[int, int], count: int, avoid: Sequence[int] = (),
+                   max_seed: int = 1000, **kwargs) -> list[int]:
+    """The first ``count`` seeds whose :func:`maze` masks differ from each other and from
+    the mazes of the seeds in ``avoid`` (many seeds give the same small maze: a 3x2 grid
+    has only a few perfect mazes that the depth-first search makes). ``kwargs`` go to
+    :func:`maze`. ValueError when fewer exist up to ``max_seed``."""
+    seen = {maze(cells, seed=s, **kwargs).mask.tobytes() for s in avoid}
+    out: list[int] = []
+    for seed in range(max_seed):
+        key = maze(cells, seed=seed, **kwargs).mask.tobytes()
+        if key not in seen:
+            seen.add(key)
+            out.append(seed)
+            if len(out) == count:
+                return out
+    raise ValueError(f"only {len(out)} distinct {cells} mazes (besides seeds {list(avoid)}) "
+                     f"up to seed {max_seed}, asked for {count}: use larger cells")
 
 
 def vascular(depth: int = 3, root_width_um: float = 80.0, narrowing: float = 0.794,

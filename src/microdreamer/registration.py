@@ -22,6 +22,8 @@ def register_envs() -> None:
             gym.register(env_id, entry_point="microdreamer.envs:MicroRobotEnv", kwargs=defaults)
     if "microdreamer/FromMask-v0" not in gym.registry:
         gym.register("microdreamer/FromMask-v0", entry_point="microdreamer.envs:make_from_mask")
+    if "microdreamer/Family-v0" not in gym.registry:
+        gym.register("microdreamer/Family-v0", entry_point="microdreamer.envs:LayoutFamilyEnv")
     if "microdreamer/Bench-v0" not in gym.registry:
         # The real bench (or its digital twin with twin=True): config= a bench YAML.
         gym.register("microdreamer/Bench-v0", entry_point="microdreamer.bench.env:make_bench_env",

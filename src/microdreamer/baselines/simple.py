@@ -99,8 +99,8 @@ class OffPolicy:
 class PlannerPolicy:
     """The :class:`~microdreamer.baselines.planner.GeodesicPlanner` as a policy.
 
-    It reads the privileged state of the simulated env (``env.unwrapped``), never the
-    observation, so it runs only on a ``MicroRobotEnv``.
+    It reads the privileged state of the simulated env (:func:`~microdreamer.envs.simulated`),
+    never the observation, so it runs only on a ``MicroRobotEnv`` (or a family of them).
     """
 
     def __init__(self, planner: Any = None) -> None:
@@ -110,13 +110,15 @@ class PlannerPolicy:
 
     def reset(self, env: gym.Env, obs: Any) -> None:
         """Check the env is a simulated one (the planner needs its layout and physics)."""
-        from ..envs import MicroRobotEnv
+        from ..envs import simulated
 
-        if not isinstance(env.unwrapped, MicroRobotEnv):
+        if simulated(env) is None:
             raise TypeError(f"PlannerPolicy needs a simulated microdreamer env "
-                            f"(MicroRobotEnv: its layout and physics); got "
-                            f"{type(env.unwrapped).__name__}")
+                            f"(MicroRobotEnv or a LayoutFamilyEnv: its layout and physics); "
+                            f"got {type(env.unwrapped).__name__}")
 
     def act(self, obs: Any, env: gym.Env) -> int | np.ndarray:
         """The planner's action for the env's current state."""
-        return self.planner.act(env.unwrapped)
+        from ..envs import simulated
+
+        return self.planner.act(simulated(env))

@@ -1,0 +1,57 @@
+"""benchmarks/generalisation.py: the family split and a quick run as written."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import generalisation  # noqa: E402
+
+from microdreamer.envs import MicroRobotEnv  # noqa: E402
+
+
+def test_family_holds_out_distinct_mazes_of_known_sizes():
+    seen, unseen = generalisation.family([(2, 2), (3, 2)], holdout=1, per_size=6)
+    labels = [generalisation.label(s) for s in seen + unseen]
+    assert len(set(labels)) == len(labels)
+    # 2x2 has only two distinct mazes: both are trained on, none held out
+    assert [generalisation.label(s) for s in unseen] == [
+        lab for lab in labels if lab.startswith("maze3x2")][-1:]
+    assert sum(lab.startswith("maze2x2") for lab in labels) == 2
+    # held out means another wall layout, not just another seed of the same maze
+    walls = {generalisation.label(s): MicroRobotEnv(**s).layout.mask.tobytes()
+             for s in seen + unseen}
+    assert len(set(walls.values())) == len(walls)
+
+
+def test_bad_size_is_refused():
+    with pytest.raises(SystemExit, match="not COLSxROWS"):
+        generalisation.parse_size("3by2")
+
+
+def test_quick_run_as_written(tmp_path):
+    # README: python benchmarks/generalisation.py (here its --quick smoke form)
+    out = tmp_path / "generalisation.json"
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "generalisation.py"),
+                          "--quick", "--sizes", "2x2,3x2", "--out", str(out)],
+                         capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-2000:]
+    record = json.loads(out.read_text())
+    head = record["headline"]
+    assert set(record["detail"]["seen"]) and set(record["detail"]["unseen"])
+    assert not set(record["detail"]["seen"]) & set(record["detail"]["unseen"])
+    assert head["finetune_maze"] in record["detail"]["unseen"]
+    assert head["budget"] == 600 and head["finetune_budget"] == 600
+    for key in ("seen_success", "unseen_success"):
+        assert 0.0 <= head[key] <= 1.0
+    assert np.isclose(head["seen_success"], np.mean(
+        [v["success"] for v in record["detail"]["seen"].values()]), atol=1e-3)
+    assert out.with_suffix(".png").stat().st_size > 0
