@@ -84,3 +84,15 @@ def test_shared_evaluation_and_planner_run_on_a_family():
     assert r["success_rate"] >= 0.9
     assert np.isfinite(r["path_efficiency"]) and r["path_efficiency"] >= 0.9
     assert isinstance(simulated(env), MicroRobotEnv)
+
+
+def test_readme_family_snippet_runs_as_written():
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = next(b for b in readme.split("```python")[1:] if "Family-v0" in b)
+    scope: dict = {}
+    exec("import gymnasium as gym\nimport microdreamer\n" + block.split("```")[0], scope)
+    info = scope["info"]
+    assert info["layout_index"] == 3 and info["layout"].startswith("vascular")
+    assert scope["family"].unwrapped.labels[:3] == [f"maze3x2-seed{s}" for s in (0, 1, 2)]

@@ -17,7 +17,7 @@ from microdreamer.agent import AgentConfig
 from microdreamer.cli import CONFIGS, load_config
 from microdreamer.parallel import AdaptiveRatio
 from microdreamer.replay import Replay
-from microdreamer.train import TrainConfig, Trainer, train
+from microdreamer.train import ConfigError, TrainConfig, Trainer, train
 
 # A micro agent: the loop logic under test does not depend on the model's size.
 MICRO = dict(deter=32, hidden=32, stoch=4, classes=4, blocks=1, units=32, cnn_depth=4,
@@ -210,3 +210,23 @@ def test_adapt_threads_must_be_a_bool():
     assert TrainConfig(adapt_threads=False).adapt_threads is False
     with pytest.raises(ConfigError, match="adapt_threads='yes' is not true or false"):
         TrainConfig(adapt_threads="yes")
+
+
+@pytest.mark.parametrize("mode", ["sync", "parallel"])
+def test_max_minutes_stops_the_run_and_says_so(tmp_path, mode):
+    # 200,000 steps would take minutes; 0.05 min (3 s) ends it after the prefill's first
+    # updates, with the final evaluation and checkpoint as after a full run.
+    cfg = micro_cfg(tmp_path, mode=mode, total_steps=200_000, max_minutes=0.05)
+    started = time.time()
+    summary = train(cfg)
+    assert summary["stopped"] == "time" and summary["env_steps"] < cfg.total_steps
+    assert time.time() - started < 60
+    assert summary["history"] and list((Path(cfg.run_dir) / "checkpoints").glob("*.pt"))
+    assert train(micro_cfg(tmp_path / "full"))["stopped"] == "steps"
+
+
+@pytest.mark.parametrize("bad", [0, -1, "soon"])
+def test_max_minutes_must_be_positive(bad):
+    with pytest.raises(ConfigError, match="max_minutes"):
+        TrainConfig(max_minutes=bad)
+    assert TrainConfig(max_minutes="30").max_minutes == 30.0

@@ -502,7 +502,8 @@ Keys are TrainConfig fields (see microdreamer/train.py): env, env_kwargs, preset
 (size1m|tiny|small|medium|large|lab), agent (AgentConfig overrides), num_envs,
 total_steps, train_ratio (replayed steps per env step), prefill, eval_every, mode
 (sync|parallel|ray), min_ratio, max_ratio, ray_actors, ray_address, target_success,
-device, threads, adapt_threads (true: one thread while another process shares the cores),
+max_minutes (stop after this much wall time; the final evaluation still runs), device,
+threads, adapt_threads (true: one thread while another process shares the cores),
 seed_replay, init_checkpoint, ... physics= and randomize= are short for env_kwargs.physics=
 (a preset name, or a physics YAML from `microdreamer calibrate`) and
 env_kwargs.randomize=.

@@ -382,7 +382,7 @@ def _learn(ray: Any, trainer: Trainer, fleet: _Fleet, progress: Any | None, sync
             done, _ = ray.wait(list(in_flight), num_returns=len(in_flight), timeout=0)
             for ref in done:
                 receive(ref)
-        if trainer.reached_target():
+        if trainer.should_stop():
             drain(60.0)  # keep the steps already taken
             break
         after_prefill = trainer.env_steps >= cfg.prefill

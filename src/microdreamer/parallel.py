@@ -103,7 +103,7 @@ def run_parallel(trainer: Any, progress: Any | None = None, sync_every: int = 10
     thread.start()
     try:
         while not stop.is_set() or trainer.env_steps < cfg.prefill and thread.is_alive():
-            if trainer.reached_target():
+            if trainer.should_stop():
                 break
             if tick is not None:
                 tick(trainer)

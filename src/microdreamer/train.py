@@ -64,6 +64,7 @@ class TrainConfig:
     log_every: int = 1_000
     checkpoint_every: int = 5_000
     target_success: float | None = None             # stop once eval success reaches it
+    max_minutes: float | None = None                # stop after this much wall time
     seed: int = 0
     device: str = "auto"
     threads: int = 2
@@ -146,6 +147,7 @@ _FIELD_RULES: dict[str, tuple[str, float | None, str]] = {
     "log_every": ("int", 1, "log_every=1000"),
     "checkpoint_every": ("int", 1, "checkpoint_every=5000"),
     "target_success": ("float?", 0, "target_success=0.9"),
+    "max_minutes": ("pos_float?", 0, "max_minutes=30"),
     "seed": ("int", 0, "seed=0"),
     "device": ("str", None, "device=auto"),
     "threads": ("int", 1, "threads=2"),
@@ -602,6 +604,17 @@ class Trainer:
         return t is not None and bool(self.history) and \
             self.history[-1]["eval/success_rate"] >= t
 
+    def out_of_time(self) -> bool:
+        """True once this run (this process, from the trainer's start) has used
+        ``max_minutes`` of wall time: the budget a bench session or a shared machine
+        allows. The final evaluation and checkpoint still run after it."""
+        limit = self.cfg.max_minutes
+        return limit is not None and time.time() - self.started >= 60.0 * limit
+
+    def should_stop(self) -> bool:
+        """The loops' stop rule besides ``total_steps``: the target reached or time out."""
+        return self.reached_target() or self.out_of_time()
+
     def policy_fn(self, agent: Agent) -> Any:
         """The acting function of the collector: random during prefill, then ``agent``."""
 
@@ -669,7 +682,7 @@ class Trainer:
         metrics: dict[str, float] = {}
         self.start_rate_clock()
         tick = getattr(progress, "tick", None)
-        while self.env_steps < cfg.total_steps and not self.reached_target():
+        while self.env_steps < cfg.total_steps and not self.should_stop():
             n = self.collector.step()
             if tick is not None:
                 tick(self)
@@ -695,7 +708,9 @@ class Trainer:
                "updates": self.updates, "episodes": self.episodes,
                "train_ratio_achieved": self.achieved_ratio(), "steps_to_90": steps_to_90,
                "final_success": self.history[-1]["eval/success_rate"] if self.history else None,
-               "best_success": self.best_success, "history": self.history}
+               "best_success": self.best_success, "history": self.history,
+               "stopped": "target" if self.reached_target() else
+               "time" if self.out_of_time() else "steps"}
         return out
 
     def close(self) -> None:
