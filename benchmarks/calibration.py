@@ -18,7 +18,9 @@ runs of 2024-04-24 in ``../shared/data/bench-logs`` and ``bench-logs-validation`
 3. Which factors explain the differences (:func:`~microdreamer.calibration.explain_sessions`,
    on top of the package's default physics: the factors domain randomisation draws).
 4. Leave-one-session-out (:func:`~microdreamer.calibration.heldout_check`): shared physics
-   fitted on the other sessions, the held-out session's factors on its first 20%, errors
+   fitted on the other sessions from a start that has seen no log
+   (:func:`~microdreamer.calibration.uninformed_physics`: the defaults are fitted on every
+   session, the held-out one too), the held-out session's factors on its first 20%, errors
    on its remaining 80%. Headline ``heldout_worst_median_rel_err``,
    ``heldout_worst_p90_rel_err``, ``heldout_worst_drift_rel_err``: the worst held-out
    session's (target < 0.20 each).
@@ -174,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     if args.heldout_only:
-        heldout = _heldout(logs, layout, defaults, seed, args.quick, say)
+        heldout = _heldout(logs, layout, seed, args.quick, say)
         headline = _heldout_headline(heldout)
         detail.update(heldout=heldout, baselines=base_err,
                       targets={k: TARGET_HELDOUT for k in HELDOUT_KEYS},
@@ -222,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     coverage = {name: r["fitted"] for name, r in zip(explain["sessions"], chosen, strict=True)}
 
     # 4. Leave one session out.
-    heldout = _heldout(logs, layout, defaults, seed, args.quick, say) if len(logs) >= 2 else []
+    heldout = _heldout(logs, layout, seed, args.quick, say) if len(logs) >= 2 else []
     worst = {k: v for k, v in _heldout_headline(heldout).items() if k in HELDOUT_KEYS}
     headline = {**_heldout_headline(heldout), **headline_of(errors)}
 
@@ -246,7 +248,9 @@ def main(argv: list[str] | None = None) -> int:
             "in-sample": "shared physics and per-session factors fitted on all sessions; "
                          "errors of the pooled replay (each session with its factors), "
                          "evaluation seed != fit seed",
-            "heldout": f"shared physics fitted on the other sessions (factors {FACTORS} "
+            "heldout": "shared physics fitted on the other sessions from "
+                       "calibration.uninformed_physics() (no log seen; the defaults are "
+                       f"fitted on every session) (factors {FACTORS} "
                        f"per session), factors {cal.SHORT_LOG_FACTORS} on the held-out "
                        f"session's first {HEADFRACTION:.0%} rows, errors on its remaining "
                        "rows; headline: the worst held-out session; errors_real_head_vs_rest:"
@@ -280,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _heldout(logs, layout, defaults, seed: int, quick: bool, say) -> list[dict]:
+def _heldout(logs, layout, seed: int, quick: bool, say) -> list[dict]:
     """The leave-one-session-out check for every session in turn, printed as it goes."""
     heldout = []
     for i, lg in enumerate(logs):
@@ -288,7 +292,7 @@ def _heldout(logs, layout, defaults, seed: int, quick: bool, say) -> list[dict]:
               f"{HEADFRACTION:.0%}) ...", flush=True)
         total = cal.heldout_steps(len(logs), FACTORS, quick=quick, episodes_too=True)
         with StepProgress(total, "held out") as bar:
-            h = cal.heldout_check(logs, layout, i, defaults, FACTORS, HEADFRACTION, seed,
+            h = cal.heldout_check(logs, layout, i, None, FACTORS, HEADFRACTION, seed,
                                   quick, log=say, episodes_too=True,
                                   on_step=lambda e: bar.advance(e["step"]), drive_laws=LAWS)
         heldout.append(h)

@@ -388,3 +388,29 @@ def test_sampling_floor_shrinks_with_more_data(chamber):
     b = cal.sampling_floor(long, chamber, resamples=10)
     assert a["resamples"] == 10
     assert 0 < b["drift_rel_err"] < a["drift_rel_err"]
+
+
+def test_heldout_folds_start_from_physics_that_saw_no_log(chamber, monkeypatch):
+    """The defaults are fitted on every lab session, the held-out one too: a fold starts
+    from uninformed_physics, which shares none of their fitted numbers."""
+    start = cal.uninformed_physics()
+    fitted = PhysicsConfig()
+    from microdreamer.physics import BENCH_DIRECTIONS
+
+    assert np.allclose(np.asarray(start.gain_um_s), BENCH_DIRECTIONS * 200.0)
+    assert start.bias_um_s == (0.0, 0.0) and start.gain_um_s != fitted.gain_um_s
+    for name in ("noise_um", "noise_dof", "bubble_radius_um"):
+        assert getattr(start, name) != getattr(fitted, name), name
+    assert np.asarray(cal.uninformed_physics(4).gain_um_s).shape == (4, 2)
+
+    seen = []
+
+    def spy(train, layout, base, *args, **kwargs):
+        seen.append(base)
+        raise RuntimeError("stop after the start is known")
+
+    monkeypatch.setattr(cal, "fit_shared", spy)
+    logs = [_sweep_log(chamber, fitted, 300, seed=i) for i in range(2)]
+    with pytest.raises(RuntimeError, match="start is known"):
+        cal.heldout_check(logs, chamber, 0, quick=True)
+    assert seen == [start]

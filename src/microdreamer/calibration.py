@@ -108,6 +108,24 @@ DEFAULT_FACTORS = ("drive", "resonance", "noise", "pzt")
 # shared physics of an earlier benchmark run: worst drift error 0.50 with them, 0.40
 # without).
 SHORT_LOG_FACTORS = ("drive", "resonance")
+
+
+def uninformed_physics(n_pzt: int = 8) -> PhysicsConfig:
+    """The physics before any of the lab's logs: the start of a leave-one-session-out fold.
+
+    The package's defaults are fitted on every session of the lab's, the held-out one too,
+    and the shared fit refines from its start (fixed-point gains, factors moved into the
+    shared physics), so a fold started there would carry the held-out session in. This
+    start knows none of them: the PZTs' ideal directions at the lab simulator's 200 um/s,
+    no bias, bubbles of the textbook 1.3 um radius (Minnaert f0 ~ 2.5 MHz, PHYSICS.md) and
+    a unit Student-t noise of 0.3 um. The drive law, the gains and bias, the noise scale
+    and tail are fitted in the fold; the latency (5 frames) and the burst shape (0.7) are
+    the model's, not refitted.
+    """
+    dirs = BENCH_DIRECTIONS if n_pzt == 8 else BENCH_DIRECTIONS[:4]
+    return PhysicsConfig(n_pzt=n_pzt, gain_um_s=tuple(map(tuple, dirs * 200.0)),
+                         bias_um_s=(0.0, 0.0), bubble_radius_um=1.3, noise_um=0.3,
+                         noise_dof=1.0)
 RESONANCE_GRID = (0.5, 0.56, 0.62, 0.69, 0.77, 0.86, 0.93, 1.0, 1.08, 1.17, 1.29, 1.42, 1.57)
 #: noise/burst search of fit_session: multipliers per round (each round's centre is 1)
 NOISE_GRIDS = ((0.5, 0.71, 1.0, 1.41, 2.0), (0.84, 1.0, 1.19))
@@ -1216,16 +1234,18 @@ def heldout_check(logs: Sequence[BenchLog], layout: Layout, index: int,
                   on_step: Callable[[dict], None] | None = None,
                   drive_laws: Sequence[tuple[float, float]] | None = None) -> dict:
     """Leave-one-session-out: fit the shared physics (with ``factors`` per training session)
-    on every log but ``logs[index]``, fit only that log's ``head_factors`` on its first
-    ``fraction`` of rows, and predict the
-    rest. Returns the errors on the rest, with the errors of the shared physics alone
-    (no session factors) beside them. With ``episodes_too``, also the same with the
+    on every log but ``logs[index]``, starting from ``base`` (default
+    :func:`uninformed_physics`, which has seen no log), fit only that log's
+    ``head_factors`` on its first ``fraction`` of rows, and predict the rest. Returns the
+    errors on the rest, with the errors of the shared physics alone (no session factors)
+    beside them. With ``episodes_too``, also the same with the
     factors fitted on every ``1/fraction``-th episode and checked on the others
     (``episodes_split``): it separates a session that changes along the run (the head
     does not represent the rest) from factors that do not transfer. ``on_step`` as in
     :func:`fit_shared`, over every fit here (:func:`heldout_steps`)."""
     train = [lg for i, lg in enumerate(logs) if i != index]
     held = logs[index]
+    base = base or uninformed_physics(N_PZT)
     fit = fit_shared(train, layout, base, factors, rounds=1 if quick else 2, seed=seed,
                      quick=quick, log=log, on_step=on_step, drive_laws=drive_laws)
     head, rest = held.split(fraction=fraction)
