@@ -10,12 +10,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
 from importlib import metadata
 from pathlib import Path
+
+from microdreamer.runs import cpu_isa, machine_info
 
 RESULTS = Path(__file__).resolve().parent / "results"
 # The lab's real data (outside the repository, ../shared/data; see its README): each bench
@@ -38,37 +39,13 @@ def parser(name: str, description: str) -> argparse.ArgumentParser:
 
 
 def machine() -> dict:
-    """CPU model, core count, torch threads, GPU (if any), Python and platform."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    info = {"cpu": cpu, "cores": os.cpu_count(), "python": sys.version.split()[0],
-            "platform": platform.platform(), "isa": isa()}
-    try:
-        import torch
-
-        info["torch_threads"] = torch.get_num_threads()
-        info["gpu"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    except ImportError:
-        info["gpu"] = None
-    return info
+    """This machine, as every result records it (one home: microdreamer.runs)."""
+    return machine_info()
 
 
 def isa() -> list[str]:
-    """The vector extensions that decide CPU speed here (AMX / AVX512-BF16 run bf16 natively;
-    a CPU with AVX-512 only ran the default run 4-5x slower per update)."""
-    try:
-        flags = next((line.split(":", 1)[1].split() for line in
-                      Path("/proc/cpuinfo").read_text().splitlines()
-                      if line.startswith("flags")), [])
-    except OSError:
-        return []
-    return [f for f in ("amx_tile", "avx512_bf16", "avx512f", "avx2") if f in flags]
+    """This CPU's speed-deciding vector extensions (microdreamer.runs.cpu_isa)."""
+    return cpu_isa()
 
 
 def versions() -> dict:

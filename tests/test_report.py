@@ -76,6 +76,9 @@ def test_report_holds_every_section_with_embedded_images(results, tmp_path):
     headline = json.loads((RESULTS / "agent_maze.json").read_text())["headline"]
     assert all(f"<th>{k}</th>" in page for k in headline)
     assert "benchmarks/training_ratio.py" in page and "AMD EPYC" in page
+    # each run folder's machine.json (written by train) names the machine it trained on
+    assert "run micro-seed0" in page and "run micro-seed1" in page
+    assert "predate machine.json" not in page
     assert "microdreamer train microdreamer/Maze-v0" in page and "--name micro-seed0-again" in page
 
 

@@ -152,3 +152,19 @@ def test_write_gif(tmp_path):
         write_gif([], tmp_path / "none.gif")
     assert not list(tmp_path.glob(".*.tmp"))
     assert runs.__all__
+
+
+def test_run_folder_records_every_machine_it_ran_on(tmp_path):
+    from microdreamer.runs import ISA_FLAGS, RunDir, machine_info, read_machines
+
+    run = RunDir(tmp_path / "r")
+    assert run.machines() == [] and read_machines(tmp_path / "missing") == []
+    run.record_machine(env_step=0)
+    run.record_machine(env_step=4000)  # a resume on another (here: the same) machine
+    entries = read_machines(run.path)
+    assert [e["env_step"] for e in entries] == [0, 4000]
+    here = machine_info()
+    assert entries[0]["cpu"] == here["cpu"] and entries[0]["cores"] == here["cores"]
+    assert set(entries[0]["isa"]) <= set(ISA_FLAGS) and "started" in entries[0]
+    run.machine_path.write_text("{not json")
+    assert run.machines() == []  # unreadable: no machine, no traceback

@@ -33,7 +33,6 @@ import io
 import json
 import math
 import os
-import platform
 import re
 import shlex
 import tempfile
@@ -44,6 +43,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from microdreamer.runs import machine_info, read_machines
 
 __all__ = ["ReportError", "build_report", "collect_inputs"]
 
@@ -888,33 +889,6 @@ def success_table(groups: Sequence[Group]) -> str:
             "over the episodes that reached it.</p>")
 
 
-def _this_machine() -> dict[str, Any]:
-    """The machine building the report (run folders do not record theirs)."""
-    cpu = platform.processor() or platform.machine()
-    isa: list[str] = []
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-        for line in text.splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-        flags = next((ln.split(":", 1)[1].split() for ln in text.splitlines()
-                      if ln.startswith("flags")), [])
-        isa = [f for f in ("amx_tile", "avx512_bf16", "avx512f", "avx2") if f in flags]
-    except OSError:
-        pass
-    info: dict[str, Any] = {"cpu": cpu, "cores": os.cpu_count(), "isa": isa,
-                            "python": platform.python_version(), "platform": platform.platform()}
-    try:
-        import torch
-
-        info["torch_threads"] = torch.get_num_threads()
-        info["gpu"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    except ImportError:
-        info["gpu"] = None
-    return info
-
-
 MACHINE_KEYS = ("cpu", "cores", "threads", "isa", "torch_threads", "gpu", "python", "platform")
 
 
@@ -927,9 +901,17 @@ def machine_table(benchmarks: Sequence[Benchmark], runs: Sequence[Path]) -> str:
             continue
         key = json.dumps({k: m.get(k) for k in MACHINE_KEYS}, sort_keys=True, default=str)
         machines.setdefault(key, (m, []))[1].append(b.name)
-    here = _this_machine()
-    what = "this report" + (f" and the rollouts of {len(runs)} run(s) (run folders do not "
-                            "record the machine they trained on)" if runs else "")
+    for run in runs:
+        for m in read_machines(run):
+            key = json.dumps({k: m.get(k) for k in MACHINE_KEYS}, sort_keys=True, default=str)
+            names = machines.setdefault(key, (m, []))[1]
+            if f"run {Path(run).name}" not in names:
+                names.append(f"run {Path(run).name}")
+    unrecorded = [Path(r).name for r in runs if not read_machines(r)]
+    here = machine_info()
+    what = "this report" + (f" and the rollouts of {len(runs)} run(s)" if runs else "") + (
+        f" (runs {', '.join(unrecorded)} predate machine.json: their training machine is "
+        "not recorded)" if unrecorded else "")
     rows = []
     entries = [*machines.values(), (here, [what])]
     for m, names in entries:

@@ -3,6 +3,7 @@
 Layout of ``runs/<name>/``::
 
     config.yaml      the full resolved config of the run
+    machine.json     the machine of every start of the run (CPU, ISA, threads, GPU)
     metrics.jsonl    one JSON object per log call: {"step": ..., "time": ..., key: value, ...}
     tb/              TensorBoard event files (the same scalars)
     checkpoints/     ckpt-<step>.pt (the last k kept), best.pt + best.json
@@ -23,6 +24,7 @@ import dataclasses
 import json
 import math
 import os
+import platform
 import re
 import shutil
 import time
@@ -37,8 +39,11 @@ __all__ = [
     "CheckpointManager",
     "MetricsLogger",
     "RunDir",
+    "cpu_isa",
     "load_checkpoint",
+    "machine_info",
     "plot_curves",
+    "read_machines",
     "read_metrics",
     "save_checkpoint",
     "write_gif",
@@ -79,6 +84,55 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
 # --------------------------------------------------------------------------------- run dir
 
 
+#: the CPU features that decide the agent's speed, in the order they matter
+ISA_FLAGS = ("amx_tile", "avx512_bf16", "avx512f", "avx2")
+
+
+def cpu_isa() -> list[str]:
+    """The vector extensions of this CPU that decide the agent's speed (AMX and AVX512-BF16
+    run bf16 natively; a CPU with AVX-512 only ran the default run 4-5x slower per update,
+    and most laptops have AVX2 only); [] where /proc/cpuinfo cannot be read."""
+    try:
+        flags = next((line.split(":", 1)[1].split() for line in
+                      Path("/proc/cpuinfo").read_text().splitlines()
+                      if line.startswith("flags")), [])
+    except OSError:
+        return []
+    return [f for f in ISA_FLAGS if f in flags]
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU model, cores, ISA, torch threads, GPU (None without one), Python and platform:
+    what a figure needs beside it to be compared."""
+    cpu = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    info: dict[str, Any] = {"cpu": cpu, "cores": os.cpu_count(), "isa": cpu_isa(),
+                            "python": platform.python_version(),
+                            "platform": platform.platform()}
+    try:
+        import torch
+
+        info["torch_threads"] = torch.get_num_threads()
+        info["gpu"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    except ImportError:
+        info["gpu"] = None
+    return info
+
+
+def read_machines(run_dir: str | Path) -> list[dict[str, Any]]:
+    """The machines a run folder's ``machine.json`` lists (oldest first), without touching
+    the folder; [] for a run from before the file, or one whose file cannot be read."""
+    try:
+        data = json.loads((Path(run_dir) / "machine.json").read_text())
+    except (OSError, ValueError):
+        return []
+    return [m for m in data if isinstance(m, dict)] if isinstance(data, list) else []
+
+
 class RunDir:
     """The folder of one run, with its subfolders created on construction.
 
@@ -110,6 +164,23 @@ class RunDir:
     @property
     def metrics_path(self) -> Path:
         return self.path / "metrics.jsonl"
+
+    @property
+    def machine_path(self) -> Path:
+        return self.path / "machine.json"
+
+    def record_machine(self, **extra: Any) -> Path:
+        """Append this machine (:func:`machine_info`, with ``extra`` such as the start's
+        env step) to ``machine.json``: a resumed run lists every machine it ran on."""
+        entries = self.machines()
+        entries.append({"started": time.strftime("%Y-%m-%d %H:%M:%S"), **machine_info(),
+                        **extra})
+        _atomic_write_bytes(self.machine_path, json.dumps(entries, indent=1).encode())
+        return self.machine_path
+
+    def machines(self) -> list[dict[str, Any]]:
+        """The machines of ``machine.json`` (:func:`read_machines`)."""
+        return read_machines(self.path)
 
     @property
     def tb_dir(self) -> Path:

@@ -500,6 +500,8 @@ class Trainer:
                 print(f"seeded the replay with {n} steps from {cfg.seed_replay}")
             if cfg.init_checkpoint:
                 self._load_weights(Path(cfg.init_checkpoint))
+        self.run.record_machine(env_step=self.env_steps, device=str(self.device),
+                                threads=cfg.threads)
         self.logger = self.run.logger()
 
     # ------------------------------------------------------------------ state
