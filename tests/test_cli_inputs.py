@@ -265,7 +265,8 @@ def test_config_values_are_checked_when_made():
     assert TrainConfig(total_steps="1e5").total_steps == 100_000  # YAML reads 1e5 as text
     assert TrainConfig(train_ratio=64).train_ratio == 64.0
     for bad in (dict(num_envs=True), dict(total_steps=1.5), dict(prefill=-1),
-                dict(env_kwargs=[1]), dict(target_success=2), dict(batch_size=0)):
+                dict(env_kwargs=[1]), dict(target_success=2), dict(batch_size=0),
+                dict(max_minutes=0)):
         with pytest.raises(ConfigError):
             TrainConfig(**bad)
     TrainConfig(batch_size=None, target_success=None, seed_replay=None)
