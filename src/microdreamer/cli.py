@@ -237,15 +237,15 @@ def _discard_failed_start(run: Path) -> None:
     """Remove the run folder of a start that failed before it recorded anything.
 
     Only a folder this command created is passed here; it goes only if it holds no env
-    step (replay chunks or logs), checkpoint, GIF or metric: the config, the empty
-    subfolders and the replay's lock file.
+    step (replay chunks or logs), checkpoint, GIF or metric: the config, the machine
+    record, the empty subfolders and the replay's lock file.
     """
     import shutil
 
     if not run.is_dir():
         return
     for p in run.rglob("*"):
-        if not p.is_file() or p.name in ("config.yaml", ".lock"):
+        if not p.is_file() or p.name in ("config.yaml", "machine.json", ".lock"):
             continue
         if p.parent == run / "tb" or (p.name == "metrics.jsonl" and p.stat().st_size == 0):
             continue
