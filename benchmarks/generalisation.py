@@ -20,6 +20,10 @@ the walls), at ``--budget`` env steps. Then:
 
 The paper's generalised model: 50% zero-shot on new channels, over 90% after 30 minutes.
 
+Beside them, on the same mazes and episodes: random actions and the geodesic planner
+(privileged state), the floor and the ceiling of a policy there (``reference``;
+``--reference-only`` evaluates just these, in a minute, into ``generalisation_reference``).
+
 Usage::
 
     python benchmarks/generalisation.py [--budget 20000] [--finetune-budget 8000] [--quick]
@@ -39,6 +43,7 @@ except ImportError:
     from benchmarks.training import QUICK_RUN, plot_success, preset, run
 
 KEYS = ["image", "agent_xy", "target_xy"]
+EVAL_SEED = 50_000  # the evaluation episodes' first seed, the same for every policy
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -77,20 +82,41 @@ def label(spec: dict) -> str:
     return f"maze{c[0]}x{c[1]}-seed{s}"
 
 
-def success_on(agent, specs: list[dict], shared: dict, episodes: int, seed: int) -> dict:
-    """Greedy success of ``agent`` on each member alone (the same seeds for each)."""
+def success_on(policy, specs: list[dict], shared: dict, episodes: int, seed: int) -> dict:
+    """Greedy success of ``policy`` (an agent, or a baseline policy) on each member alone
+    (the same seeds for each)."""
     from microdreamer.envs import MicroRobotEnv
     from microdreamer.evaluation import AgentPolicy, evaluate_policy
 
+    if not hasattr(policy, "reset"):
+        policy = AgentPolicy(policy)
     out = {}
     for spec in specs:
         env = MicroRobotEnv(**{**shared, **spec})
-        r = evaluate_policy(env, AgentPolicy(agent), episodes=episodes, seed=seed)
+        r = evaluate_policy(env, policy, episodes=episodes, seed=seed)
         out[label(spec)] = {"success": r["success_rate"], "steps": r["steps_to_target"],
                             "collisions": r["collisions"],
                             "path_efficiency": r["path_efficiency"]}
         print(f"  {label(spec):<18} success {r['success_rate']:.2f}", flush=True)
     return out
+
+
+def reference(seen: list[dict], unseen: list[dict], shared: dict, episodes: int) -> dict:
+    """Random actions and the geodesic planner on the benchmark's mazes and episodes."""
+    from microdreamer.baselines import PlannerPolicy, RandomPolicy
+
+    out = {}
+    for name, policy in (("random", RandomPolicy(seed=0)), ("planner", PlannerPolicy())):
+        print(f"{name}:", flush=True)
+        per = {"seen": success_on(policy, seen, shared, episodes, seed=EVAL_SEED),
+               "unseen": success_on(policy, unseen, shared, episodes, seed=EVAL_SEED)}
+        out[name] = {**per, **{f"{k}_success": round(mean_success(v), 3)
+                               for k, v in per.items()}}
+    return out
+
+
+def mean_success(per_maze: dict) -> float:
+    return sum(v["success"] for v in per_maze.values()) / len(per_maze)
 
 
 def main() -> None:
@@ -107,6 +133,8 @@ def main() -> None:
     p.add_argument("--scratch", action="store_true", help="also train from scratch on the "
                    "fine-tuning maze (same budget)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--reference-only", action="store_true",
+                   help="only random actions and the planner on the same mazes (no training)")
     args = p.parse_args()
 
     from microdreamer.cli import _load_run
@@ -119,6 +147,14 @@ def main() -> None:
     shared = {"max_steps": args.max_steps}
     print(f"family: {len(seen)} seen {[label(s) for s in seen]}, {len(unseen)} unseen "
           f"{[label(s) for s in unseen]}", flush=True)
+    episodes = 2 if args.quick else args.episodes
+    if args.reference_only:
+        ref = reference(seen, unseen, shared, episodes)
+        headline = {f"{name}_{k}": r[f"{k}_success"] for name, r in ref.items()
+                    for k in ("seen", "unseen")}
+        write_result("generalisation_reference", args, headline,
+                     {"reference": ref, "episodes_per_maze": episodes}, started)
+        return
     work = Path(tempfile.mkdtemp(prefix="mdbench-generalisation-"))
     agent_keys = {"agent.encoder_keys": KEYS, "agent.decoder_keys": KEYS}
     overrides = dict(env="microdreamer/Family-v0", env_kwargs={"layouts": seen, **shared},
@@ -128,11 +164,11 @@ def main() -> None:
                                                      **(QUICK_RUN if args.quick else {})})
     fam = run("family", out_dir=work, **cfg)
     _, agent, ckpt = _load_run(fam["run_dir"])
-    episodes = 2 if args.quick else args.episodes
     print("seen mazes:", flush=True)
-    seen_r = success_on(agent, seen, shared, episodes, seed=50_000)
+    seen_r = success_on(agent, seen, shared, episodes, seed=EVAL_SEED)
     print("unseen mazes (zero-shot):", flush=True)
-    unseen_r = success_on(agent, unseen, shared, episodes, seed=50_000)
+    unseen_r = success_on(agent, unseen, shared, episodes, seed=EVAL_SEED)
+    ref = reference(seen, unseen, shared, episodes)
 
     target = unseen[0]
     tune = dict(env="microdreamer/Maze-v0", env_kwargs={**shared, **target},
@@ -147,18 +183,20 @@ def main() -> None:
         runs["scratch"] = run("scratch", out_dir=work, **{**cfg, **tune, "prefill": 4000
                                                           if not args.quick else 200})
 
-    mean = lambda r: sum(v["success"] for v in r.values()) / len(r)  # noqa: E731
-    headline = {"seen_success": round(mean(seen_r), 3),
-                "unseen_success": round(mean(unseen_r), 3),
+    headline = {"seen_success": round(mean_success(seen_r), 3),
+                "unseen_success": round(mean_success(unseen_r), 3),
                 "unseen_after_finetune": runs["finetune"]["final_success"],
                 "finetune_steps": runs["finetune"]["steps_to_90"],
                 "finetune_maze": label(target), "budget": cfg["total_steps"],
                 "finetune_budget": tune["total_steps"],
-                "family_wall_min": round(fam["wall_s"] / 60, 1)}
+                "family_wall_min": round(fam["wall_s"] / 60, 1),
+                **{f"{name}_{k}": r[f"{k}_success"] for name, r in ref.items()
+                   for k in ("seen", "unseen")}}
     if "scratch" in runs:
         headline["scratch_steps"] = runs["scratch"]["steps_to_90"]
         headline["scratch_final_success"] = runs["scratch"]["final_success"]
-    detail = {"seen": seen_r, "unseen": unseen_r, "family_run": fam, "runs": runs,
+    detail = {"seen": seen_r, "unseen": unseen_r, "reference": ref, "family_run": fam,
+              "runs": runs,
               "checkpoint": str(ckpt), "episodes_per_maze": episodes}
     path = write_result("generalisation", args, headline, detail, started)
     curves = {"family (eval on seen)": fam["history"],

@@ -55,3 +55,21 @@ def test_quick_run_as_written(tmp_path):
     assert np.isclose(head["seen_success"], np.mean(
         [v["success"] for v in record["detail"]["seen"].values()]), atol=1e-3)
     assert out.with_suffix(".png").stat().st_size > 0
+    # random actions and the planner on the same mazes and episodes, beside the agent
+    ref = record["detail"]["reference"]
+    assert set(ref["planner"]["seen"]) == set(record["detail"]["seen"])
+    assert head["planner_seen"] == ref["planner"]["seen_success"]
+    assert {"random_seen", "random_unseen", "planner_unseen"} <= set(head)
+
+
+def test_reference_only_evaluates_the_baselines_without_training(tmp_path):
+    out = tmp_path / "reference.json"
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "generalisation.py"),
+                          "--reference-only", "--episodes", "4", "--sizes", "2x2,3x2",
+                          "--out", str(out)],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-2000:]
+    record = json.loads(out.read_text())
+    assert record["detail"]["episodes_per_maze"] == 4 and "train" not in run.stdout
+    # the planner knows the maze: it beats random actions on the mazes it is shown
+    assert record["headline"]["planner_seen"] > record["headline"]["random_seen"]
