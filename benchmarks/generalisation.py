@@ -62,13 +62,8 @@ def family(sizes: list[tuple[int, int]], holdout: int, per_size: int
 
     seen, unseen = [], []
     for cells in sizes:
-        seeds = []
-        for n in range(per_size, 0, -1):  # as many distinct ones as exist, up to per_size
-            try:
-                seeds = distinct_mazes(cells, n, max_seed=300)
-                break
-            except ValueError:
-                continue
+        # as many distinct ones as exist, up to per_size
+        seeds = distinct_mazes(cells, per_size, max_seed=300, strict=False)
         cut = len(seeds) - holdout if len(seeds) > holdout + 1 else len(seeds)
         specs = [{"layout": "maze", "layout_kwargs": {"cells": list(cells), "seed": s}}
                  for s in seeds]

@@ -155,3 +155,4 @@ def test_distinct_mazes_differ_and_say_when_there_are_too_few():
     assert maze((3, 2), seed=more[0]).mask.tobytes() not in masks
     with pytest.raises(ValueError, match="only 2 distinct"):
         distinct_mazes(2, 3, max_seed=200)
+    assert distinct_mazes(2, 3, max_seed=200, strict=False) == distinct_mazes(2, 2)

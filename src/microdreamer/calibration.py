@@ -108,6 +108,15 @@ DEFAULT_FACTORS = ("drive", "resonance", "noise", "pzt")
 # shared physics of an earlier benchmark run: worst drift error 0.50 with them, 0.40
 # without).
 SHORT_LOG_FACTORS = ("drive", "resonance")
+RESONANCE_GRID = (0.5, 0.56, 0.62, 0.69, 0.77, 0.86, 0.93, 1.0, 1.08, 1.17, 1.29, 1.42, 1.57)
+#: noise/burst search of fit_session: multipliers per round (each round's centre is 1)
+NOISE_GRIDS = ((0.5, 0.71, 1.0, 1.41, 2.0), (0.84, 1.0, 1.19))
+NOISE_GRIDS_QUICK = ((0.5, 1.0, 2.0),)
+BAND_MIN_FRAMES = 150         # a frequency band enters the resonance fit with this many frames
+BAND_FRAMES_PER_SAMPLE = 8    # frames per independent sample (one command is held ~8 frames)
+RESONANCE_PRIOR = 0.3         # prior spread (log) of the bubble size between sessions
+DRIVE_PRIOR = 0.2             # prior spread (log) of the drive efficiency between sessions
+DRIFT_ELASTICITY = 0.8        # d ln(simulated drift) / d ln(drive), typical (walls block)
 
 
 def uninformed_physics(n_pzt: int = 8) -> PhysicsConfig:
@@ -118,23 +127,13 @@ def uninformed_physics(n_pzt: int = 8) -> PhysicsConfig:
     shared physics), so a fold started there would carry the held-out session in. This
     start knows none of them: the PZTs' ideal directions at the lab simulator's 200 um/s,
     no bias, bubbles of the textbook 1.3 um radius (Minnaert f0 ~ 2.5 MHz, PHYSICS.md) and
-    a unit Student-t noise of 0.3 um. The drive law, the gains and bias, the noise scale
-    and tail are fitted in the fold; the latency (5 frames) and the burst shape (0.7) are
-    the model's, not refitted.
+    a Student-t noise of 0.3 um with one degree of freedom. The drive law, the gains and
+    bias, the noise scale and tail are fitted in the fold; the latency (5 frames) and the
+    burst shape (0.7) are the model's, not refitted.
     """
-    dirs = BENCH_DIRECTIONS if n_pzt == 8 else BENCH_DIRECTIONS[:4]
-    return PhysicsConfig(n_pzt=n_pzt, gain_um_s=tuple(map(tuple, dirs * 200.0)),
+    return PhysicsConfig(n_pzt=n_pzt, gain_um_s=PhysicsConfig.lab_sim(n_pzt=n_pzt).gain_um_s,
                          bias_um_s=(0.0, 0.0), bubble_radius_um=1.3, noise_um=0.3,
                          noise_dof=1.0)
-RESONANCE_GRID = (0.5, 0.56, 0.62, 0.69, 0.77, 0.86, 0.93, 1.0, 1.08, 1.17, 1.29, 1.42, 1.57)
-#: noise/burst search of fit_session: multipliers per round (each round's centre is 1)
-NOISE_GRIDS = ((0.5, 0.71, 1.0, 1.41, 2.0), (0.84, 1.0, 1.19))
-NOISE_GRIDS_QUICK = ((0.5, 1.0, 2.0),)
-BAND_MIN_FRAMES = 150         # a frequency band enters the resonance fit with this many frames
-BAND_FRAMES_PER_SAMPLE = 8    # frames per independent sample (one command is held ~8 frames)
-RESONANCE_PRIOR = 0.3         # prior spread (log) of the bubble size between sessions
-DRIVE_PRIOR = 0.2             # prior spread (log) of the drive efficiency between sessions
-DRIFT_ELASTICITY = 0.8        # d ln(simulated drift) / d ln(drive), typical (walls block)
 
 
 class CalibrationError(ValueError):

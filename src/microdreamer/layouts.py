@@ -387,11 +387,12 @@ def maze(cells: int | tuple[int, int] = 4, corridor_um: float = 80.0, wall_um: f
 
 
 def distinct_mazes(cells: int | tuple[int, int], count: int, avoid: Sequence[int] = (),
-                   max_seed: int = 1000, **kwargs) -> list[int]:
+                   max_seed: int = 1000, strict: bool = True, **kwargs) -> list[int]:
     """The first ``count`` seeds whose :func:`maze` masks differ from each other and from
     the mazes of the seeds in ``avoid`` (many seeds give the same small maze: a 3x2 grid
     has only a few perfect mazes that the depth-first search makes). ``kwargs`` go to
-    :func:`maze`. ValueError when fewer exist up to ``max_seed``."""
+    :func:`maze`. When fewer exist up to ``max_seed``: ValueError, or with ``strict=False``
+    the ones there are."""
     seen = {maze(cells, seed=s, **kwargs).mask.tobytes() for s in avoid}
     out: list[int] = []
     for seed in range(max_seed):
@@ -401,6 +402,8 @@ def distinct_mazes(cells: int | tuple[int, int], count: int, avoid: Sequence[int
             out.append(seed)
             if len(out) == count:
                 return out
+    if not strict:
+        return out
     raise ValueError(f"only {len(out)} distinct {cells} mazes (besides seeds {list(avoid)}) "
                      f"up to seed {max_seed}, asked for {count}: use larger cells")
 

@@ -901,13 +901,16 @@ def machine_table(benchmarks: Sequence[Benchmark], runs: Sequence[Path]) -> str:
             continue
         key = json.dumps({k: m.get(k) for k in MACHINE_KEYS}, sort_keys=True, default=str)
         machines.setdefault(key, (m, []))[1].append(b.name)
+    unrecorded = []
     for run in runs:
-        for m in read_machines(run):
+        recorded = read_machines(run)
+        if not recorded:
+            unrecorded.append(Path(run).name)
+        for m in recorded:
             key = json.dumps({k: m.get(k) for k in MACHINE_KEYS}, sort_keys=True, default=str)
             names = machines.setdefault(key, (m, []))[1]
             if f"run {Path(run).name}" not in names:
                 names.append(f"run {Path(run).name}")
-    unrecorded = [Path(r).name for r in runs if not read_machines(r)]
     here = machine_info()
     what = "this report" + (f" and the rollouts of {len(runs)} run(s)" if runs else "") + (
         f" (runs {', '.join(unrecorded)} predate machine.json: their training machine is "

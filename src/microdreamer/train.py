@@ -711,8 +711,10 @@ class Trainer:
                "train_ratio_achieved": self.achieved_ratio(), "steps_to_90": steps_to_90,
                "final_success": self.history[-1]["eval/success_rate"] if self.history else None,
                "best_success": self.best_success, "history": self.history,
+               # the final evaluation can run past max_minutes: a run that took every
+               # step stopped by steps, whatever the clock says after it
                "stopped": "target" if self.reached_target() else
-               "time" if self.out_of_time() else "steps"}
+               "steps" if self.env_steps >= self.cfg.total_steps else "time"}
         return out
 
     def close(self) -> None:
