@@ -39,6 +39,8 @@ def main() -> None:
     p.add_argument("--max-minutes", type=float, default=60.0,
                    help="wall-time cap per ratio (the largest ratios hit it first)")
     args = p.parse_args()
+    if not args.max_minutes > 0:
+        p.error(f"--max-minutes {args.max_minutes:g}: give a positive cap, e.g. 20")
     runs = {}
     for ratio in args.ratios:
         cfg = preset(args.config, args.cells, args.max_steps, env=args.env,

@@ -27,3 +27,12 @@ def test_quick_sweep_reports_every_ratio_with_why_it_stopped(tmp_path):
     assert head["runs"]["10"]["updates"] > head["runs"]["1"]["updates"]
     assert head["max_minutes"] == 5.0
     assert out.with_suffix(".png").stat().st_size > 0
+
+
+def test_a_cap_that_is_not_positive_is_refused_before_any_run(tmp_path):
+    out = tmp_path / "training_ratio.json"
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "training_ratio.py"),
+                          "--quick", "--max-minutes", "0", "--out", str(out)],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert run.returncode == 2 and "--max-minutes 0: give a positive cap" in run.stderr
+    assert "Traceback" not in run.stderr and not out.exists()
