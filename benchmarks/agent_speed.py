@@ -42,20 +42,29 @@ from microdreamer.agent import Agent, AgentConfig
 from microdreamer.agent.runtime import cpu_bf16_supported
 
 try:
-    from common import emulable_isas, gemm_peak_gflops, in_fresh_process, isa_env, machine
-    from default_run_speed import run_one as default_run_row
-except ImportError:  # run as a module from the project root
-    from benchmarks.common import (
+    from common import (
+        SHEEPRL_VENV,
         emulable_isas,
         gemm_peak_gflops,
         in_fresh_process,
         isa_env,
         machine,
+        sheeprl_python,
+    )
+    from default_run_speed import run_one as default_run_row
+except ImportError:  # run as a module from the project root
+    from benchmarks.common import (
+        SHEEPRL_VENV,
+        emulable_isas,
+        gemm_peak_gflops,
+        in_fresh_process,
+        isa_env,
+        machine,
+        sheeprl_python,
     )
     from benchmarks.default_run_speed import run_one as default_run_row
 
 ROOT = Path(__file__).resolve().parent
-SHEEPRL_VENV = Path("/tmp/sheeprl-venv")
 
 
 def make_batch(b: int, t: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -260,21 +269,11 @@ print("RESULT " + json.dumps({"params": nparams, "times": times,
 def sheeprl_bench(b: int, t: int, updates: int, threads: int, size: str,
                   precision: str = "32-true") -> dict:
     """Install sheeprl in a separate venv and time its DreamerV3 update; never fakes numbers."""
-    py = SHEEPRL_VENV / "bin" / "python"
     log: list[str] = []
     try:
-        if not py.exists():
-            subprocess.run([sys.executable, "-m", "venv", str(SHEEPRL_VENV)], check=True,
-                           capture_output=True, text=True, timeout=300)
-        ok = subprocess.run([str(py), "-c", "import sheeprl"], capture_output=True)
-        if ok.returncode != 0:
-            pip = subprocess.run(
-                [str(py), "-m", "pip", "install", "-q",
-                 f"torch=={torch.__version__.split('+')[0]}", "sheeprl"],
-                capture_output=True, text=True, timeout=1200)
-            log.append(pip.stdout[-2000:] + pip.stderr[-4000:])
-            if pip.returncode != 0:
-                return {"ok": False, "reason": "pip install sheeprl failed", "log": log}
+        py = sheeprl_python(log)
+        if py is None:
+            return {"ok": False, "reason": "pip install sheeprl failed", "log": log}
         script = SHEEPRL_VENV / "bench_sheeprl.py"
         script.write_text(SHEEPRL_SCRIPT)
         run = subprocess.run([str(py), str(script), str(threads), str(b), str(t), str(updates),

@@ -24,6 +24,9 @@ RESULTS = Path(__file__).resolve().parent / "results"
 LAB_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 LAB_SESSIONS = (LAB_DATA / "bench-logs", LAB_DATA / "bench-logs-validation")
 LAB_CHIP = LAB_DATA / "chips" / "default_segmentation_vascular_large.png"
+# sheeprl (the reference DreamerV3) lives in a venv of its own: its pins (lightning, hydra)
+# stay out of ours; agent_speed.py and standard_tasks.py install it there on first use.
+SHEEPRL_VENV = Path("/tmp/sheeprl-venv")
 PACKAGES = ("microdreamer", "numpy", "scipy", "torch", "gymnasium",
             "opencv-contrib-python-headless", "stable-baselines3", "sheeprl")
 
@@ -129,3 +132,21 @@ def gemm_peak_gflops(n: int = 2048, reps: int = 5) -> float:
     for _ in range(reps):
         torch.mm(a, a)
     return reps * 2 * n ** 3 / (time.perf_counter() - t0) / 1e9
+
+
+def sheeprl_python(log: list[str]) -> Path | None:
+    """The Python of ``SHEEPRL_VENV`` with sheeprl importable, installing it (with this
+    process's torch version) on first use; None if that fails, with pip's output in ``log``."""
+    import torch
+
+    py = SHEEPRL_VENV / "bin" / "python"
+    if not py.exists():
+        subprocess.run([sys.executable, "-m", "venv", str(SHEEPRL_VENV)], check=True,
+                       capture_output=True, text=True, timeout=300)
+    if subprocess.run([str(py), "-c", "import sheeprl"], capture_output=True).returncode == 0:
+        return py
+    pip = subprocess.run([str(py), "-m", "pip", "install", "-q",
+                          f"torch=={torch.__version__.split('+')[0]}", "sheeprl"],
+                         capture_output=True, text=True, timeout=1200)
+    log.append(pip.stdout[-2000:] + pip.stderr[-4000:])
+    return py if pip.returncode == 0 else None
