@@ -73,8 +73,10 @@ def family(sizes: list[tuple[int, int]], holdout: int, per_size: int
 
 
 def label(spec: dict) -> str:
-    c, s = spec["layout_kwargs"]["cells"], spec["layout_kwargs"]["seed"]
-    return f"maze{c[0]}x{c[1]}-seed{s}"
+    """The member's name, as ``Family-v0`` labels it."""
+    from microdreamer.envs import MicroRobotEnv, layout_label
+
+    return layout_label(MicroRobotEnv(**spec))
 
 
 def success_on(policy, specs: list[dict], shared: dict, episodes: int, seed: int) -> dict:

@@ -325,6 +325,13 @@ def make_from_mask(path: str | None = None, **kwargs) -> MicroRobotEnv:
     return MicroRobotEnv(layout=str(path), **kwargs)
 
 
+def layout_label(env: MicroRobotEnv) -> str:
+    """The name of ``env``'s chip: its layout's name, with the generator's seed where it has
+    one (``maze3x2-seed11``); ``Family-v0``'s labels and ``info["layout"]``."""
+    seed = env.layout_kwargs.get("seed")
+    return env.layout.name + (f"-seed{seed}" if seed is not None else "")
+
+
 class LayoutFamilyEnv(gym.Env):
     """One env over a family of chips: each episode runs on one layout of the family.
 
@@ -380,10 +387,8 @@ class LayoutFamilyEnv(gym.Env):
         self.observation_space = first.observation_space
         self.action_space = first.action_space
         self.render_mode = first.render_mode
-        #: one name per member: the layout's name, with its seed where it has one
-        self.labels = [env.layout.name + (f"-seed{env.layout_kwargs['seed']}"
-                                          if "seed" in env.layout_kwargs else "")
-                       for env in self.members]
+        #: one name per member (:func:`layout_label`)
+        self.labels = [layout_label(env) for env in self.members]
         self.index = 0
 
     @property
