@@ -13,6 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import standard_tasks  # noqa: E402
+from common import SHEEPRL_VENV  # noqa: E402
 
 
 def test_sheeprl_lines_give_episodes_and_test_return():
@@ -80,3 +81,19 @@ def test_quick_run_of_ours_as_written(tmp_path):
     assert result["headline"]["return_at_budget"]["pendulum"]["ours"] == row["curve"][-1]["return"]
     assert row["curve"][-1]["return"] < 0  # Pendulum's returns are negative costs
     assert out.with_suffix(".png").exists()
+
+
+@pytest.mark.skipif(not (SHEEPRL_VENV / "bin" / "python").exists(),
+                    reason="sheeprl's venv is not installed here (agent_speed.py or a full "
+                           "standard_tasks.py run installs it)")
+def test_quick_run_of_sheeprl_as_written(tmp_path):
+    out = tmp_path / "standard.json"
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "standard_tasks.py"),
+                          "--quick", "--agents", "sheeprl", "--tasks", "cartpole",
+                          "--out", str(out)],
+                         capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-3000:]
+    row = json.loads(out.read_text())["detail"]["tasks"]["cartpole"]["sheeprl"]
+    assert row["ok"], row.get("log")
+    assert row["episodes"] >= 10 and row["curve"][-1]["return"] > 0
+    assert "algo.replay_ratio=0.03125" in row["overrides"]  # quick: ratio 8 over 16 x 16

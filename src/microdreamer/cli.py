@@ -396,7 +396,7 @@ def cmd_play(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    """Write one self-contained HTML report of runs and benchmark results (report.py)."""
+    """Write one self-contained HTML report of runs and benchmark results (microdreamer.report)."""
     from microdreamer.report import ReportError, build_report
 
     if args.episodes < 0:
@@ -582,7 +582,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Learning curves, success tables, benchmark headlines, the "
                        "training-ratio figure, greedy trajectories over the chip and episode "
                        "GIFs, machine and commands, in one HTML file with every image "
-                       "embedded (microdreamer/report.py). Example: microdreamer report "
+                       "embedded (microdreamer.report). Example: microdreamer report "
                        "runs/ benchmarks/results/ -o report.html")
     p.add_argument("inputs", nargs="+", metavar="RUN_OR_RESULT",
                    help="run folders, benchmark result JSONs, PNG figures, or folders "
