@@ -60,6 +60,17 @@ WINDOW = 20          # training episodes per point of the curve (the trainer's t
 LOG_EVERY = 1000     # env steps between points
 EPISODE_LINE = re.compile(r"policy_step=(\d+), reward_env_\d+=(-?[\d.]+(?:e[-+]?\d+)?)")
 TEST_LINE = re.compile(r"Test - Reward: (-?[\d.]+(?:e[-+]?\d+)?)")
+# run by sheeprl's Python on its TensorBoard folder: the replay ratio it logged (gradient
+# steps over policy steps so far), to check that it trained as often as ours
+SHEEPRL_RATIO_SCRIPT = """
+import json, sys
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+acc = EventAccumulator(sys.argv[1], size_guidance={"scalars": 0})
+acc.Reload()
+tag = "Params/replay_ratio"
+points = [(e.step, e.value) for e in acc.Scalars(tag)] if tag in acc.Tags()["scalars"] else []
+print("RESULT " + json.dumps(points))
+"""
 
 
 def ours_config(task: str, budget: int, ratio: float, prefill: int, num_envs: int,
@@ -137,14 +148,32 @@ def run_sheeprl(task: str, budget: int, ratio: float, prefill: int, num_envs: in
             lines.append((time.time() - start, line.rstrip()))
         rc = proc.wait()
         wall = time.time() - start
+        ratio_log = sheeprl_ratio_log(py, Path(work))
     episodes, test = parse_sheeprl(lines)
     if rc != 0 or not episodes:
         return {"ok": False, "reason": f"sheeprl exited {rc} with {len(episodes)} episodes",
                 "overrides": args, "log": [ln for _, ln in lines[-60:]]}
     points = curve(episodes, LOG_EVERY if not quick else 100, budget)
+    step, logged = ratio_log[-1] if ratio_log else (None, None)
     return {"ok": True, "overrides": args, "wall_s": round(wall, 1), "curve": points,
             "return_at_budget": points[-1]["return"] if points else None,
-            "episodes": len(episodes), "test_return": test}
+            "episodes": len(episodes), "test_return": test,
+            "updates": round(step * logged) if ratio_log else None,
+            "replay_ratio_logged": logged}
+
+
+def sheeprl_ratio_log(py: Path, work: Path) -> list[tuple[int, float]]:
+    """(policy step, replay ratio so far) as sheeprl logged them under ``work``; [] if its
+    TensorBoard files cannot be read."""
+    events = sorted(work.glob("logs/**/events.out.tfevents.*"))
+    if not events:
+        return []
+    script = work / "read_ratio.py"
+    script.write_text(SHEEPRL_RATIO_SCRIPT)
+    run = subprocess.run([str(py), str(script), str(events[-1])], capture_output=True,
+                         text=True, timeout=300)
+    line = next((ln for ln in run.stdout.splitlines() if ln.startswith("RESULT ")), None)
+    return [tuple(p) for p in json.loads(line[7:])] if line else []
 
 
 def run_ours(task: str, budget: int, ratio: float, prefill: int, num_envs: int,

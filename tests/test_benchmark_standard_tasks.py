@@ -68,14 +68,18 @@ def test_bad_arguments_are_refused_before_anything_runs(args, message, capsys):
     assert message in capsys.readouterr().err
 
 
-def test_quick_run_of_ours_as_written(tmp_path):
-    out = tmp_path / "standard.json"
+def quick_run(out: Path, agent: str, task: str) -> dict:
+    """``standard_tasks.py --quick`` for one agent and task, as a user runs it; its JSON."""
     run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "standard_tasks.py"),
-                          "--quick", "--agents", "ours", "--tasks", "pendulum",
-                          "--out", str(out)],
+                          "--quick", "--agents", agent, "--tasks", task, "--out", str(out)],
                          capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert run.returncode == 0, run.stderr[-3000:]
-    result = json.loads(out.read_text())
+    return json.loads(out.read_text())
+
+
+def test_quick_run_of_ours_as_written(tmp_path):
+    out = tmp_path / "standard.json"
+    result = quick_run(out, "ours", "pendulum")
     row = result["detail"]["tasks"]["pendulum"]["ours"]
     assert row["ok"] and row["curve"], row
     assert result["headline"]["return_at_budget"]["pendulum"]["ours"] == row["curve"][-1]["return"]
@@ -87,13 +91,10 @@ def test_quick_run_of_ours_as_written(tmp_path):
                     reason="sheeprl's venv is not installed here (agent_speed.py or a full "
                            "standard_tasks.py run installs it)")
 def test_quick_run_of_sheeprl_as_written(tmp_path):
-    out = tmp_path / "standard.json"
-    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "standard_tasks.py"),
-                          "--quick", "--agents", "sheeprl", "--tasks", "cartpole",
-                          "--out", str(out)],
-                         capture_output=True, text=True, timeout=600, cwd=ROOT)
-    assert run.returncode == 0, run.stderr[-3000:]
-    row = json.loads(out.read_text())["detail"]["tasks"]["cartpole"]["sheeprl"]
+    result = quick_run(tmp_path / "standard.json", "sheeprl", "cartpole")
+    row = result["detail"]["tasks"]["cartpole"]["sheeprl"]
     assert row["ok"], row.get("log")
     assert row["episodes"] >= 10 and row["curve"][-1]["return"] > 0
     assert "algo.replay_ratio=0.03125" in row["overrides"]  # quick: ratio 8 over 16 x 16
+    # it trained as often as ours would: (600 - 200 prefill) x 8 / (16 x 16) updates
+    assert row["updates"] == pytest.approx(400 * 8 / 256, abs=2)
