@@ -134,21 +134,25 @@ def run_sheeprl(task: str, budget: int, ratio: float, prefill: int, num_envs: in
                 threads: int, seed: int, quick: bool) -> dict:
     """One sheeprl run on ``task``; its curve, wall time and test return, or why it failed."""
     log: list[str] = []
-    py = sheeprl_python(log)
-    if py is None:
-        return {"ok": False, "reason": "pip install sheeprl failed", "log": log}
     args = sheeprl_overrides(task, budget, ratio, prefill, num_envs, seed)
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     lines: list[tuple[float, str]] = []
-    with tempfile.TemporaryDirectory(prefix="sheeprl-") as work:
-        start = time.time()
-        proc = subprocess.Popen([str(py), "-m", "sheeprl", *args], cwd=work, env=env,
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        for line in proc.stdout:
-            lines.append((time.time() - start, line.rstrip()))
-        rc = proc.wait()
-        wall = time.time() - start
-        ratio_log = sheeprl_ratio_log(py, Path(work))
+    try:  # a failed install or start is recorded as the reason, as agent_speed.py does
+        py = sheeprl_python(log)
+        if py is None:
+            return {"ok": False, "reason": "pip install sheeprl failed", "log": log}
+        with tempfile.TemporaryDirectory(prefix="sheeprl-") as work:
+            start = time.time()
+            proc = subprocess.Popen([str(py), "-m", "sheeprl", *args], cwd=work, env=env,
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                    text=True)
+            for line in proc.stdout:
+                lines.append((time.time() - start, line.rstrip()))
+            rc = proc.wait()
+            wall = time.time() - start
+            ratio_log = sheeprl_ratio_log(py, Path(work))
+    except (subprocess.SubprocessError, OSError) as err:
+        return {"ok": False, "reason": f"{type(err).__name__}: {err}", "log": log}
     episodes, test = parse_sheeprl(lines)
     if rc != 0 or not episodes:
         return {"ok": False, "reason": f"sheeprl exited {rc} with {len(episodes)} episodes",
