@@ -1,3 +1,5 @@
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -80,6 +82,28 @@ def test_target_around_robot():
             env.layout.um_per_px
         assert 60 <= d_um <= 120
 
+
+
+def test_progress_reward_does_not_jump_at_walls():
+    # Against a wall the swarm sits where its nominal size does not fit. The geodesic
+    # distance there was once replaced by the straight line: it then changed by up to 47 px
+    # more than the swarm moved in a step (a progress reward of ~+-1.6 for nothing) on
+    # these episodes; a few px of grid error remain.
+    env = MicroRobotEnv(layout="maze", max_steps=200, target_mode="around",
+                        start_mode="random")
+    env.action_space.seed(0)
+    rc, excess = env.reward_cfg, []
+    for seed in range(4):
+        env.reset(seed=seed)
+        done = False
+        while not done:
+            before = (env.state.x, env.state.y)
+            _, reward, terminated, truncated, info = env.step(env.action_space.sample())
+            done = terminated or truncated
+            if not (info["collided"] or terminated):
+                change_px = abs(reward + rc.step_cost) * env._diag / rc.progress_gain
+                excess.append(change_px - math.dist(before, (env.state.x, env.state.y)))
+    assert len(excess) > 500 and max(excess) < 10.0
 
 def test_bad_kwargs():
     with pytest.raises(ValueError, match="action_type"):

@@ -70,6 +70,25 @@ def test_geodesic_equals_straight_line_in_open_chamber():
     assert d == pytest.approx(80.0, rel=0.03)
 
 
+
+def test_continued_field_is_finite_and_keeps_the_reachable_values():
+    # Two rooms joined by a gap a robot of radius 5 cannot pass: the far room and the walls
+    # are inf for it; continued, each takes its nearest reachable pixel plus the way there.
+    mask = np.zeros((60, 120), bool)
+    mask[10:50, 5:55] = mask[10:50, 65:115] = True
+    mask[28:32, 55:65] = True
+    lay = Layout(mask, 1.0, starts=[[20, 30]], targets=[[40, 30]])
+    raw = lay.distance_field(lay.targets[0], 5.0)
+    cont = lay.distance_field(lay.targets[0], 5.0, continued=True)
+    assert np.isinf(raw).any() and np.isfinite(cont).all()
+    ok = np.isfinite(raw)
+    assert np.allclose(cont[ok], raw[ok])
+    # one pixel into the blocked gap costs about one pixel more than its reachable neighbour
+    row = 30
+    edge = int(np.flatnonzero(ok[row])[-1])
+    assert 0.5 <= cont[row, edge + 1] - raw[row, edge] <= 1.5
+    assert np.isinf(raw).sum() == np.isinf(lay.distance_field(lay.targets[0], 5.0)).sum()
+
 def test_from_mask_png_roundtrip(tmp_path):
     import cv2
 

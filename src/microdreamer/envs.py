@@ -192,8 +192,9 @@ class MicroRobotEnv(gym.Env):
         self._target_xy = np.clip(target / self._size, 0, 1).astype(np.float32)
         self.state = self.physics.reset(start[0], start[1], rng)
         # The geodesic field is computed for the episode's initial swarm radius (cached
-        # per target), not re-solved as the swarm shrinks.
-        self._field = (self.layout.distance_field(target, self.radius_px)
+        # per target), not re-solved as the swarm shrinks; continued into the walls and
+        # gaps that radius does not fit, where the swarm can still be.
+        self._field = (self.layout.distance_field(target, self.radius_px, continued=True)
                        if self.reward_cfg.distance == "geodesic" else None)
         self.steps = 0
         self._dist = self._distance()
@@ -239,8 +240,7 @@ class MicroRobotEnv(gym.Env):
             h, w = self._field.shape
             g = float(self._field[min(max(int(s.y + 0.5), 0), h - 1),
                                   min(max(int(s.x + 0.5), 0), w - 1)])
-            # Off the field (the swarm shrank into a gap the nominal swarm cannot pass):
-            # fall back to the straight-line distance.
+            # inf only where no pixel is reachable at all (a layout the swarm cannot use)
             d = g if math.isfinite(g) else d
         return d / self._diag
 

@@ -136,24 +136,29 @@ class Layout:
         return self._cache[key]
 
     # ------------------------------------------------------------------ geodesics
-    def distance_field(self, target_xy: np.ndarray, radius_px: float = 0.0) -> np.ndarray:
+    def distance_field(self, target_xy: np.ndarray, radius_px: float = 0.0,
+                       continued: bool = False) -> np.ndarray:
         """Geodesic distance (px) from every pixel to ``target_xy`` through free space.
 
         The path is restricted to where a robot of ``radius_px`` fits; unreachable pixels
-        hold ``inf``. Computed once per (target, radius) on a grid of at most
-        128 cells a side (8-connected Dijkstra, so within ~8% of the true length) and
-        cached; pixel values are upsampled from that grid plus the straight distance to
-        the cell centre.
+        hold ``inf``, or with ``continued`` the value of the nearest reachable pixel plus
+        the straight distance to it (:func:`continue_field`). Computed once per (target,
+        radius) on a grid of at most 128 cells a side (8-connected Dijkstra, so within ~8%
+        of the true length) and cached; pixel values are upsampled from that grid plus the
+        straight distance to the cell centre.
         """
         target_xy = np.asarray(target_xy, dtype=np.float64).reshape(2)
         step = self._geo_step()
         key = ("geo", int(target_xy[0] // step), int(target_xy[1] // step),
-               round(float(radius_px), 3))
+               round(float(radius_px), 3), continued)
         cache: OrderedDict = self._cache.setdefault("geo_lru", OrderedDict())
         if key in cache:
             cache.move_to_end(key)
             return cache[key]
-        field_ = self._compute_distance_field(target_xy, radius_px, step)
+        if continued:
+            field_ = continue_field(self.distance_field(target_xy, radius_px))[0]
+        else:
+            field_ = self._compute_distance_field(target_xy, radius_px, step)
         cache[key] = field_
         if len(cache) > _GEO_CACHE_SIZE:
             cache.popitem(last=False)
@@ -294,6 +299,24 @@ def _points(value, what: str, name: str) -> np.ndarray:
         raise LayoutError(f"layout '{name}': {what} must be finite (x, y) pairs, shape (N, 2); "
                           f"got shape {arr.shape}")
     return arr
+
+
+def continue_field(field_: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``field_`` continued where it is ``inf``: the value of the nearest finite pixel plus
+    the straight distance to it; with that pixel's row and column for every pixel.
+
+    A swarm can sit where its nominal size does not fit (against a wall, or shrunk into a
+    gap). Measured there with the straight line instead, the distance jumped by up to half
+    a chip diagonal in one step at a wall corner, and a progress reward paid for it. An
+    all-``inf`` field is returned unchanged.
+    """
+    h, w = field_.shape
+    ys, xs = np.mgrid[0:h, 0:w]
+    finite = np.isfinite(field_)
+    if finite.all() or not finite.any():
+        return field_.astype(np.float64), ys, xs
+    _, (iy, ix) = ndi.distance_transform_edt(~finite, return_indices=True)
+    return field_[iy, ix].astype(np.float64) + np.hypot(xs - ix, ys - iy), iy, ix
 
 
 def bilinear(grid: np.ndarray, xy: np.ndarray) -> np.ndarray:

@@ -106,7 +106,9 @@ class AgentConfig:
     retnorm_decay: float = 0.99
     retnorm_limit: float = 1.0
     retnorm_perc: tuple[float, float] = (5.0, 95.0)
-    backprop_dynamics: bool = False  # continuous actions: actor gradient through the model
+    # continuous actions: the actor's gradient goes back through the frozen model (as the
+    # 2023 paper and sheeprl do); REINFORCE (False) did not learn Pendulum-v1 in 10k steps
+    backprop_dynamics: bool = True
     # --- optimisation
     optimizer: str = "laprop"  # "laprop" (one optimiser) or "adam" (v1: per-module)
     lr: float = 4e-5

@@ -22,10 +22,9 @@ from functools import lru_cache
 from typing import Any
 
 import numpy as np
-from scipy import ndimage as ndi
 
 from ..envs import MicroRobotEnv
-from ..layouts import Layout
+from ..layouts import Layout, continue_field
 from ..physics import brenner_normal, faxen_parallel
 
 
@@ -198,11 +197,9 @@ class GeodesicPlanner:
         best = None
         for margin in (self.wall_margin, 0.5 * self.wall_margin, 0.0):
             raw = env.layout.distance_field(env.target, r_q * (1 + margin))
-            finite = np.isfinite(raw)
-            if not finite.any():
+            if not np.isfinite(raw).any():
                 continue
-            _, (iy, ix) = ndi.distance_transform_edt(~finite, return_indices=True)
-            best = raw, iy, ix
+            best, iy, ix = continue_field(raw)
             # A blocked target makes the field end short of it (at the nearest free cell).
             ok = True
             for px, py, tol in ((tx, ty, 0.5 * env.target_radius_px),
@@ -212,12 +209,11 @@ class GeodesicPlanner:
                 ok = ok and math.hypot(ix[cy, cx] - px, iy[cy, cx] - py) <= tol
             if ok:
                 break
-        ys, xs = np.mgrid[0:grid.h, 0:grid.w]
         if best is None:  # nothing reachable at all: the straight line
+            ys, xs = np.mgrid[0:grid.h, 0:grid.w]
             out = np.hypot(xs - tx, ys - ty)
         else:
-            raw, iy, ix = best
-            out = raw[iy, ix].astype(np.float64) + np.hypot(xs - ix, ys - iy)
+            out = best
         if len(grid.fields) >= 128:
             grid.fields.clear()
         grid.fields[key] = out
