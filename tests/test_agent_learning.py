@@ -72,16 +72,17 @@ class Track:
 
 
 def run(discrete: bool, updates: int, seed: int = 0, eval_every: int = 200,
-        log_every: int = 0, scale: float | None = None) -> tuple[float, float, int]:
+        log_every: int = 0, scale: float | None = None, **agent: object
+        ) -> tuple[float, float, int]:
     """Train with 1 update per env step (4 envs) until a greedy evaluation (every
     ``eval_every`` updates) reaches 0.9 or ``updates`` are done; return that success, the
-    wall time and the env steps."""
+    wall time and the env steps. ``agent``: AgentConfig overrides."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     env = Track(4, discrete, seed, scale)
     cfg = AgentConfig.from_preset(
         "tiny", deter=128, hidden=64, units=64, cnn_depth=8, classes=8, stoch=8, blocks=4,
-        lr=3e-4, warmup=0, mlp_layers=2, imag_horizon=10)
+        lr=3e-4, warmup=0, mlp_layers=2, imag_horizon=10, **agent)
     agent = Agent(env.obs_space, env.act_space, cfg)
     n, tlen, bsz = env.n, 16, 16
     adim = () if discrete else (1,)
@@ -149,8 +150,13 @@ def test_learns_discrete_track():
 
 @pytest.mark.slow
 def test_learns_continuous_track():
-    # Measured on the dev CPU: 1.0 success at the 2,000-update evaluation (127 s).
-    success, wall, steps = run(discrete=False, updates=3000)
+    # REINFORCE, as before dynamics backpropagation became the continuous default. Measured
+    # on the dev CPU: 1.0 success at the 2,000-update evaluation (127 s; 292 s on a 2-core
+    # AMD EPYC). With the default (backpropagation) this sparse, terminal +1 task reached
+    # only 0.50 after 3,000 updates (590 s, same EPYC), while it learns Pendulum-v1 and the
+    # continuous 2x2 maze that REINFORCE did not: which estimator suits which task is open
+    # (issue 16).
+    success, wall, steps = run(discrete=False, updates=3000, backprop_dynamics=False)
     print(f"continuous: success {success:.2f} after {steps} env steps, {wall:.0f}s")
     assert success >= 0.9
 
