@@ -83,7 +83,6 @@ def test_target_around_robot():
         assert 60 <= d_um <= 120
 
 
-
 def test_progress_reward_does_not_jump_at_walls():
     # Against a wall the swarm sits where its nominal size does not fit. The geodesic
     # distance there was once replaced by the straight line: it then changed by up to 47 px
@@ -104,6 +103,7 @@ def test_progress_reward_does_not_jump_at_walls():
                 change_px = abs(reward + rc.step_cost) * env._diag / rc.progress_gain
                 excess.append(change_px - math.dist(before, (env.state.x, env.state.y)))
     assert len(excess) > 500 and max(excess) < 10.0
+
 
 def test_bad_kwargs():
     with pytest.raises(ValueError, match="action_type"):

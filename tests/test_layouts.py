@@ -70,7 +70,6 @@ def test_geodesic_equals_straight_line_in_open_chamber():
     assert d == pytest.approx(80.0, rel=0.03)
 
 
-
 def test_continued_field_is_finite_and_keeps_the_reachable_values():
     # Two rooms joined by a gap a robot of radius 5 cannot pass: the far room and the walls
     # are inf for it; continued, each takes its nearest reachable pixel plus the way there.
@@ -88,6 +87,7 @@ def test_continued_field_is_finite_and_keeps_the_reachable_values():
     edge = int(np.flatnonzero(ok[row])[-1])
     assert 0.5 <= cont[row, edge + 1] - raw[row, edge] <= 1.5
     assert np.isinf(raw).sum() == np.isinf(lay.distance_field(lay.targets[0], 5.0)).sum()
+
 
 def test_from_mask_png_roundtrip(tmp_path):
     import cv2
