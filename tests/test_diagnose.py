@@ -11,7 +11,7 @@ import torch
 
 import microdreamer  # noqa: F401  (registers the environments)
 from microdreamer.agent import Agent, AgentConfig
-from microdreamer.diagnose import _real_return, diagnose, summary_lines
+from microdreamer.diagnose import _auc, _real_return, diagnose, summary_lines
 
 SMALL = dict(deter=64, hidden=32, units=32, cnn_depth=4, classes=4, stoch=4, blocks=2,
              warmup=0, encoder_keys=("agent_xy", "target_xy"),
@@ -32,29 +32,56 @@ def test_untrained_model_predicts_zero_reward_and_no_return_ranking():
     # the reward head is zero-initialised: every class is predicted as exactly 0
     seen = [r for r in report["reward"].values() if r["steps"]]
     assert seen and all(r["pred_mean"] == pytest.approx(0.0, abs=1e-6) for r in seen)
+    # a constant prediction tells no class apart from the rest
+    assert all(r["auc"] == 0.5 for name, r in report["reward"].items()
+               if r["steps"] and name != "mid")
     assert sum(r["steps"] for r in report["reward"].values()) == pytest.approx(
         report["episodes"]["mean_length"] * 2)
     assert set(report["reconstruction"]) == {"agent_xy_mae", "target_xy_mae"}
     im = report["imagination"]
     assert im["states"] == 2 and len(im["per_state"][0]["model"]) == env.action_space.n
     # constant imagined returns cannot rank the actions: no correlation is reported
-    assert im["mean_corr"] is None
+    assert im["mean_corr"] is None and im["first_reward"]["corr"] is None
+    assert im["first_reward"]["abs_error"] > 0
     assert all(np.isfinite(s["real"]).all() for s in im["per_state"])
     assert any("imagined vs real" in line for line in summary_lines(report))
 
 
-def test_real_return_is_the_discounted_sum_of_a_copied_rollout():
+def test_real_return_is_the_discounted_sum_of_reseeded_copies():
     env, agent = _setup()
     obs, _ = env.reset(seed=3)
     _, state = agent.policy({k: v[None] for k, v in obs.items()}, None, np.array([True]))
     twin = copy.deepcopy(env)
+    twin.unwrapped.reseed_noise(5)
     torch.manual_seed(1)
-    got = _real_return(agent, env, state, np.int64(2), horizon=1, rollouts=1)
+    got, first = _real_return(agent, env, state, np.int64(2), horizon=1, rollouts=1, seed=5)
     _, r, _, _, _ = twin.step(np.int64(2))
-    # one step: the return is that step's reward (physics noise is seeded in the copy)
-    assert got == pytest.approx(r)
+    # one step: the return is that step's reward, with the copy's noise drawn from the seed
+    assert got == pytest.approx(r) and first == pytest.approx(r)
     # the original env was not stepped
     assert env.unwrapped.steps == 0
+
+
+def test_reseeded_copies_draw_their_own_noise():
+    env, _ = _setup()
+    env.reset(seed=3)
+    ends = []
+    for seed in (0, 1, 0):
+        sim = copy.deepcopy(env)
+        sim.unwrapped.reseed_noise(seed)
+        for _ in range(3):
+            sim.step(np.int64(1))
+        ends.append((sim.unwrapped.state.x, sim.unwrapped.state.y))
+    # a plain deep copy would repeat the original's noise: the copies' real outcomes are
+    # then one draw, not a mean over the swarm's random motion
+    assert ends[0] == ends[2] and ends[0] != ends[1]
+
+
+def test_auc_ranks_a_class_against_the_rest():
+    assert _auc(np.array([2.0, 3.0]), np.array([0.0, 1.0])) == 1.0
+    assert _auc(np.array([0.0]), np.array([1.0, 2.0])) == 0.0
+    assert _auc(np.array([1.0, 1.0]), np.array([1.0])) == 0.5
+    assert _auc(np.array([]), np.array([1.0])) is None
 
 
 def test_bad_arguments_are_named():

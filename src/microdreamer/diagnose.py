@@ -6,12 +6,20 @@ Three checks on fresh episodes of the agent's own (sampled) policy:
   error in the key's units) and the image MSE, i.e. whether the latent kept the state.
 * ``reward``: the reward head's mean prediction against the real mean, per reward class
   (``low`` r <= -1, e.g. collisions; ``high`` r >= 1, e.g. reaching the target; ``mid``
-  otherwise), i.e. whether the rare events that decide the task are predicted.
+  otherwise), and ``auc``: how often a step of the class is predicted below (``low``) or
+  above (``high``) a step outside it (0.5: not told apart). The head learns the expected
+  reward, so where an event is random given what the agent saw (a push near a wall is
+  blocked or not by the swarm's random motion), its steps are predicted between the
+  event's reward and the rest even by a perfect model: ``auc`` and the first-step check
+  below say whether the model knows the event's odds.
 * ``imagination``: at sampled states, for each candidate action (every discrete action,
   or ``candidates`` random ones of a Box), the model's discounted H-step return (take the
   action, then follow the policy in imagination) against the real one (deep copies of the
-  environment, same action, then the same policy). Their per-state Pearson correlation
-  over actions tells model exploitation (low) from actor problems (high, yet bad policy).
+  environment, same action, then the same policy; each copy's random motion reseeded
+  where the env can, so the real figure is a mean over it). Their per-state Pearson
+  correlation over actions tells model exploitation (low) from actor problems (high, yet
+  bad policy). The same for the first step's reward alone (``first_reward``): the model's
+  prediction against the real mean over the copies, i.e. the expected reward of each action.
 
 This is how the maze's learning problem was found (``README`` and the issue notes): at a
 reconstruction scale of 1 the vector model kept ~6 px of position and imagined returns
@@ -26,9 +34,19 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from scipy.stats import rankdata
 
 from .agent import Agent
 from .agent.nets import twohot_mean
+
+
+def _auc(inside: np.ndarray, outside: np.ndarray) -> float | None:
+    """P(a score of ``inside`` > one of ``outside``), ties counted half (Mann-Whitney)."""
+    if not len(inside) or not len(outside):
+        return None
+    ranks = rankdata(np.concatenate([inside, outside]))
+    u = ranks[:len(inside)].sum() - len(inside) * (len(inside) + 1) / 2
+    return float(u / (len(inside) * len(outside)))
 
 
 def _episode(agent: Agent, env: gym.Env, seed: int, keep_at: set[int]
@@ -91,9 +109,15 @@ def _posterior_report(agent: Agent, batches: list[dict[str, np.ndarray]]) -> dic
     real_r, pred_r = np.concatenate(real), np.concatenate(pred)
     classes = {"low": real_r <= -1.0, "high": real_r >= 1.0}
     classes["mid"] = ~(classes["low"] | classes["high"])
+    sign = {"low": -1.0, "high": 1.0}
+    # ranked at 1e-5 reward units: below that the spread is float rounding (an untrained,
+    # zero-initialised reward head predicts ~1e-7), not a ranking
+    ranked = np.round(pred_r, 5)
     reward = {name: {"steps": int(m.sum()),
                      "real_mean": float(real_r[m].mean()) if m.any() else None,
-                     "pred_mean": float(pred_r[m].mean()) if m.any() else None}
+                     "pred_mean": float(pred_r[m].mean()) if m.any() else None,
+                     "auc": (_auc(sign[name] * ranked[m], sign[name] * ranked[~m])
+                             if name in sign else None)}
               for name, m in classes.items()}
     return {"reconstruction": {k: float(np.mean(v)) for k, v in errors.items()},
             "reward": reward}
@@ -108,38 +132,58 @@ def _candidates(agent: Agent, count: int, rng: np.random.Generator) -> list[np.n
 
 @torch.no_grad()
 def _imagined_return(agent: Agent, state: dict, action: np.ndarray, horizon: int,
-                     rollouts: int) -> float:
+                     rollouts: int) -> tuple[float, float]:
+    """The model's mean discounted return and its first step's predicted reward."""
     wm, rssm, gamma = agent.wm, agent.wm.rssm, agent.cfg.gamma
     deter = state["deter"].repeat(rollouts, 1)
     stoch = state["stoch"].repeat(rollouts, 1)
     act = agent._to_model(torch.as_tensor(np.asarray(action))).reshape(1, -1).repeat(rollouts, 1)
     ret, live = torch.zeros(rollouts), torch.ones(rollouts)
+    first = 0.0
     for h in range(horizon):
         deter, stoch = rssm.img_step(deter, stoch, rssm.action_in(act))
         feat = wm.feat(deter, stoch)
-        ret += live * gamma**h * twohot_mean(wm.reward(feat), wm.bins)
+        reward = twohot_mean(wm.reward(feat), wm.bins)
+        if h == 0:
+            first = float(reward.mean())
+        ret += live * gamma**h * reward
         live = live * torch.sigmoid(wm.cont(feat).squeeze(-1).float())
         act = agent.actor.sample(agent.actor.dist(feat))
-    return float(ret.mean())
+    return float(ret.mean()), first
 
 
 def _real_return(agent: Agent, env: gym.Env, state: dict, action: np.ndarray, horizon: int,
-                 rollouts: int) -> float:
-    gamma, total = agent.cfg.gamma, 0.0
+                 rollouts: int, seed: int = 0) -> tuple[float, float]:
+    """Mean discounted return and mean first reward over ``rollouts`` copies of ``env``;
+    an env with ``reseed_noise`` draws each copy's noise from ``seed + rollout``."""
+    gamma, total, first = agent.cfg.gamma, 0.0, 0.0
     first_action = agent._to_model(torch.as_tensor(np.asarray(action))).reshape(1, -1)
-    for _ in range(rollouts):
+    for i in range(rollouts):
         sim = copy.deepcopy(env)
+        reseed = getattr(sim.unwrapped, "reseed_noise", None)
+        if reseed is not None:
+            reseed(seed + i)
         st = {"deter": state["deter"], "stoch": state["stoch"], "action": first_action}
         act, ret = action, 0.0
         for h in range(horizon):
             obs, r, term, trunc, _ = sim.step(act)
             ret += gamma**h * float(r)
+            if h == 0:
+                first += float(r)
             if term or trunc:
                 break
             a, st = agent.policy({k: v[None] for k, v in obs.items()}, st, np.array([False]))
             act = a[0]
         total += ret
-    return total / rollouts
+    return total / rollouts, first / rollouts
+
+
+def _corr(a: list[float], b: list[float]) -> float | None:
+    # a spread below 1e-6 reward units is float rounding (an untrained, zero-initialised
+    # reward head predicts ~1e-7), not a ranking of the actions
+    if len(a) < 2 or np.std(a) <= 1e-6 or np.std(b) <= 1e-6:
+        return None
+    return float(np.corrcoef(a, b)[0, 1])
 
 
 def diagnose(agent: Agent, env: gym.Env, episodes: int = 3, states: int = 8,
@@ -168,25 +212,32 @@ def diagnose(agent: Agent, env: gym.Env, episodes: int = 3, states: int = 8,
                           "mean_return": float(np.mean([b["reward"][0, 1:].sum()
                                                         for b in batches]))}
     per_state = []
-    for sim, obs, prev_state, first in kept:
+    for i, (sim, obs, prev_state, first) in enumerate(kept):
         # the agent's posterior at this observation (what it acts from)
         _, st = agent.policy({k: v[None] for k, v in obs.items()}, prev_state, first)
         acts = _candidates(agent, candidates, rng)
-        model = [_imagined_return(agent, st, a, horizon, rollouts) for a in acts]
-        real = [_real_return(agent, sim, st, a, horizon, rollouts) for a in acts]
-        corr = None
-        # a spread below 1e-6 reward units is float rounding (an untrained, zero-initialised
-        # reward head predicts ~1e-7), not a ranking of the actions
-        if np.std(model) > 1e-6 and np.std(real) > 1e-6:
-            corr = float(np.corrcoef(model, real)[0, 1])
-        per_state.append({"model": model, "real": real, "corr": corr,
-                          "abs_error": float(np.mean(np.abs(np.subtract(model, real))))})
+        model, model_r = zip(*[_imagined_return(agent, st, a, horizon, rollouts)
+                               for a in acts], strict=True)
+        real, real_r = zip(*[_real_return(agent, sim, st, a, horizon, rollouts,
+                                          seed=seed + 1000 * i) for a in acts], strict=True)
+        per_state.append({"model": list(model), "real": list(real),
+                          "corr": _corr(model, real),
+                          "abs_error": float(np.mean(np.abs(np.subtract(model, real)))),
+                          "first_reward_model": list(model_r),
+                          "first_reward_real": list(real_r)})
     corrs = [s["corr"] for s in per_state if s["corr"] is not None]
+    pooled_model = [r for s in per_state for r in s["first_reward_model"]]
+    pooled_real = [r for s in per_state for r in s["first_reward_real"]]
     report["imagination"] = {
         "horizon": horizon, "rollouts": rollouts, "states": len(per_state),
         "mean_corr": float(np.mean(corrs)) if corrs else None,
         "mean_abs_error": (float(np.mean([s["abs_error"] for s in per_state]))
                            if per_state else None),
+        # every (state, action) pooled: within a state the actions often pay the same
+        "first_reward": {"corr": _corr(pooled_model, pooled_real),
+                         "abs_error": (float(np.mean(np.abs(np.subtract(pooled_model,
+                                                                         pooled_real))))
+                                       if per_state else None)},
         "per_state": per_state}
     return report
 
@@ -200,12 +251,17 @@ def summary_lines(report: dict[str, Any]) -> list[str]:
         lines.append(f"decoder {key}: {err:.4g}")
     for name, r in report["reward"].items():
         if r["steps"]:
+            auc = "" if r.get("auc") is None else f", told apart from the rest {r['auc']:.2f}"
             lines.append(f"reward {name} ({r['steps']} steps): real {r['real_mean']:+.3f}, "
-                         f"predicted {r['pred_mean']:+.3f}")
+                         f"predicted {r['pred_mean']:+.3f}{auc}")
     im = report["imagination"]
     if im["states"]:
         corr = "n/a" if im["mean_corr"] is None else f"{im['mean_corr']:+.2f}"
         lines.append(f"imagined vs real {im['horizon']}-step return over actions: mean "
                      f"correlation {corr}, mean abs error {im['mean_abs_error']:.3f} "
                      f"({im['states']} states)")
+        fr = im["first_reward"]
+        corr = "n/a" if fr["corr"] is None else f"{fr['corr']:+.2f}"
+        lines.append(f"first-step reward, predicted vs real mean over the copies: "
+                     f"correlation {corr}, mean abs error {fr['abs_error']:.3f}")
     return lines

@@ -201,6 +201,12 @@ class MicroRobotEnv(gym.Env):
         self._trail = [(self.state.x, self.state.y)]
         return self._obs(), self._info(False)
 
+    def reseed_noise(self, seed: int) -> None:
+        """Draw the swarm's random motion afresh from ``seed`` from the next step on; the
+        episode (layout, target, swarm) stays. A deep copy of the env repeats the original's
+        noise otherwise: ``diagnose`` reseeds its copies to average real outcomes over it."""
+        self.physics.reseed(np.random.default_rng(seed))
+
     def _reachable(self) -> np.ndarray:
         labels, _ = self.layout.component_of(self.physics_cfg.radius_um / self.layout.um_per_px)
         return labels

@@ -481,6 +481,12 @@ class SwarmPhysics:
         self._noise_i = 0
         return SwarmState(float(x), float(y), float(self.cfg.radius_um))
 
+    def reseed(self, rng: np.random.Generator) -> None:
+        """Draw the random motion from ``rng`` from the next frame on; the state stays."""
+        self.rng = rng
+        self._noise = np.zeros((0, 2))
+        self._noise_i = 0
+
     def response(self, freq_hz: float) -> float:
         """Cached :func:`resonance_response` at one frequency."""
         key = round(float(freq_hz), -3)
