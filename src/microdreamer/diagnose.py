@@ -18,8 +18,10 @@ Three checks on fresh episodes of the agent's own (sampled) policy:
   environment, same action, then the same policy; each copy's random motion reseeded
   where the env can, so the real figure is a mean over it). Their per-state Pearson
   correlation over actions tells model exploitation (low) from actor problems (high, yet
-  bad policy). The same for the first step's reward alone (``first_reward``): the model's
-  prediction against the real mean over the copies, i.e. the expected reward of each action.
+  bad policy). The same for the next step's reward alone (``first_reward``, pooled over
+  states and actions): the model's prediction against the real mean over the copies, i.e.
+  the expected reward. Under a latency longer than a step (the bench's 5 frames at 4
+  frames a step) it is settled by the commands already sent, whatever the action tried.
 
 This is how the maze's learning problem was found (``README`` and the issue notes): at a
 reconstruction scale of 1 the vector model kept ~6 px of position and imagined returns
