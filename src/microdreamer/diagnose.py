@@ -36,19 +36,17 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from scipy.stats import rankdata
+from scipy.stats import mannwhitneyu
 
 from .agent import Agent
 from .agent.nets import twohot_mean
 
 
 def _auc(inside: np.ndarray, outside: np.ndarray) -> float | None:
-    """P(a score of ``inside`` > one of ``outside``), ties counted half (Mann-Whitney)."""
+    """P(a score of ``inside`` > one of ``outside``), ties counted half (Mann-Whitney U)."""
     if not len(inside) or not len(outside):
         return None
-    ranks = rankdata(np.concatenate([inside, outside]))
-    u = ranks[:len(inside)].sum() - len(inside) * (len(inside) + 1) / 2
-    return float(u / (len(inside) * len(outside)))
+    return float(mannwhitneyu(inside, outside).statistic / (len(inside) * len(outside)))
 
 
 def _episode(agent: Agent, env: gym.Env, seed: int, keep_at: set[int]

@@ -476,9 +476,7 @@ class SwarmPhysics:
 
     def reset(self, x: float, y: float, rng: np.random.Generator) -> SwarmState:
         """A swarm at (x, y) mask px with the configured radius."""
-        self.rng = rng
-        self._noise = np.zeros((0, 2))
-        self._noise_i = 0
+        self.reseed(rng)
         return SwarmState(float(x), float(y), float(self.cfg.radius_um))
 
     def reseed(self, rng: np.random.Generator) -> None:
