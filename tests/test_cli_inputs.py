@@ -373,6 +373,18 @@ def test_missing_run_path_is_an_error_and_creates_nothing(command, tmp_path, cap
     assert list(plain.iterdir()) == []  # no tb/, checkpoints/ ... made in it
 
 
+@pytest.mark.parametrize("flag, value", [("--horizon", "0"), ("--rollouts", "-1"),
+                                         ("--episodes", "0"), ("--states", "-1"),
+                                         ("--horizon", "six")])
+def test_diagnose_bad_counts_are_usage_errors(flag, value, tmp_path, capsys):
+    # refused while parsing: the run folder is not even looked at, nothing is written
+    with pytest.raises(SystemExit) as exit_info:
+        main(["diagnose", str(tmp_path), flag, value])
+    assert exit_info.value.code == 2
+    assert f"argument {flag}: expected a whole number" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_run_without_checkpoint_is_an_error(trained, tmp_path, capsys):
     run = _copy(trained, tmp_path)
     shutil.rmtree(run / "checkpoints")

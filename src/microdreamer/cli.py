@@ -513,14 +513,22 @@ file is one "error: ..." line, exit status 2, and nothing is created.
 """
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got '{text}'") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {value}")
-    return value
+def _int_at_least(minimum: int):
+    """An argparse type: a whole number >= ``minimum``, else a usage error naming it."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected a whole number >= {minimum}, got '{text}'") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(
+                f"expected a whole number >= {minimum}, got {value}")
+        return value
+    return parse
+
+
+_positive_int = _int_at_least(1)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -561,10 +569,10 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Decoder error, reward predictions per reward class and "
                        "imagined vs real returns per action (microdreamer/diagnose.py).")
     p.add_argument("run")
-    p.add_argument("--episodes", type=int, default=3)
-    p.add_argument("--states", type=int, default=8)
-    p.add_argument("--horizon", type=int, default=6)
-    p.add_argument("--rollouts", type=int, default=8)
+    p.add_argument("--episodes", type=_positive_int, default=3)
+    p.add_argument("--states", type=_int_at_least(0), default=8)
+    p.add_argument("--horizon", type=_positive_int, default=6)
+    p.add_argument("--rollouts", type=_positive_int, default=8)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint", choices=("best", "latest"), default="best",
                    help="the best evaluation's checkpoint (default; the untrained one when "
