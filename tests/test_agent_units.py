@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from microdreamer.agent import PRESETS, Agent, AgentConfig
-from microdreamer.agent.behavior import PercentileNorm, lambda_return
+from microdreamer.agent.behavior import Actor, PercentileNorm, lambda_return
 from microdreamer.agent.convs import StridedConv2d, StridedConvTranspose2d, _StridedConv
 from microdreamer.agent.nets import (
     ConvDecoder,
@@ -84,6 +84,18 @@ def test_unimix():
     assert torch.allclose(probs, torch.tensor([[0.9925, 0.0025, 0.0025, 0.0025]]), atol=1e-6)
     assert torch.allclose(unimix_logits(logits, 0.0).exp(), logits.softmax(-1))
     assert torch.allclose(unimix_probs(logits, 0.01), probs)
+
+
+def test_untrained_actor_is_near_uniform():
+    # the reference's policy outscale 0.01: every action about equally likely at the start,
+    # and a continuous actor centred with its widest spread
+    torch.manual_seed(0)
+    feat = torch.randn(512, 64)
+    logp, _ = Actor(64, 9, True, AgentConfig(units=32)).dist(feat)
+    entropy = -(logp.exp() * logp).sum(-1)
+    assert entropy.min() > 0.995 * math.log(9)
+    mean, std = Actor(64, 2, False, AgentConfig(units=32)).dist(feat)
+    assert mean.abs().mean() < 0.1 and std.min() > 0.85
 
 
 def test_sample_onehot_frequencies_and_straight_through():

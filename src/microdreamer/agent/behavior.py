@@ -71,7 +71,11 @@ class Actor(nn.Module):
         super().__init__()
         self.discrete, self.act_dim, self.cfg = discrete, act_dim, cfg
         out = act_dim if discrete else 2 * act_dim
-        self.net = MLP(feat, cfg.units, cfg.mlp_layers, out=out, norm=cfg.norm)
+        # the reference's policy outscale: the first policy is near uniform (std near its
+        # top for continuous actions); at 1.0 the discrete actor started at 1.9 of 2.2 nats
+        # and collapsed onto one action within ~250 updates on every suite task
+        self.net = MLP(feat, cfg.units, cfg.mlp_layers, out=out, norm=cfg.norm,
+                       outscale=0.01)
 
     def dist(self, feat: torch.Tensor, onehot: OneHot | None = None
              ) -> tuple[torch.Tensor, torch.Tensor | None]:
