@@ -50,19 +50,19 @@ def _auc(inside: np.ndarray, outside: np.ndarray) -> float | None:
 
 
 def _episode(agent: Agent, env: gym.Env, seed: int, keep_at: set[int]
-             ) -> tuple[dict[str, np.ndarray], list[tuple[gym.Env, dict, dict]]]:
-    """One sampled-policy episode as a (1, T) batch, plus (env copy, obs, agent state)
-    at the steps in ``keep_at`` (before the agent acts there)."""
+             ) -> tuple[dict[str, np.ndarray], dict[int, tuple]]:
+    """One sampled-policy episode as a (1, T) batch, plus step -> (env copy, obs, agent
+    state, is_first) at the steps in ``keep_at`` that it reaches (before the agent acts)."""
     obs, _ = env.reset(seed=seed)
     state, first = None, np.array([True])
     steps: dict[str, list] = {k: [] for k in agent.obs_keys}
     rewards, actions, firsts, terms = [0.0], [None], [True], [False]
-    kept = []
+    kept = {}
     for t in range(10**6):
         for k in agent.obs_keys:
             steps[k].append(obs[k])
         if t in keep_at:
-            kept.append((copy.deepcopy(env), obs, state, first.copy()))
+            kept[t] = (copy.deepcopy(env), obs, state, first.copy())
         action, state = agent.policy({k: v[None] for k, v in obs.items()}, state, first)
         obs, r, term, trunc, _ = env.step(action[0])
         first = np.array([False])
@@ -191,7 +191,8 @@ def diagnose(agent: Agent, env: gym.Env, episodes: int = 3, states: int = 8,
              ) -> dict[str, Any]:
     """Run the three checks of this module's docstring; returns a JSON-ready report.
 
-    ``states`` states are taken at evenly spaced steps of the first episode; each costs
+    ``states`` states are taken at evenly spaced steps of the first half of the episode
+    limit, from the first episode that reaches each step; each costs
     ``len(actions) * rollouts * horizon`` env steps for the real returns.
     """
     if episodes < 1 or states < 0 or horizon < 1 or rollouts < 1:
@@ -200,11 +201,12 @@ def diagnose(agent: Agent, env: gym.Env, episodes: int = 3, states: int = 8,
     rng = np.random.default_rng(seed)
     max_steps = getattr(env.unwrapped, "max_steps", None) or 100
     keep_at = {int(i) for i in np.linspace(0, max(0, int(max_steps) // 2), states)}
-    batches, kept = [], []
+    batches, kept = [], {}
     for ep in range(episodes):
-        batch, k = _episode(agent, env, seed + ep, keep_at if ep == 0 else set())
+        # a step that an episode ends before is taken from the next one
+        batch, k = _episode(agent, env, seed + ep, keep_at - kept.keys())
         batches.append(batch)
-        kept += k
+        kept.update(k)
     report = _posterior_report(agent, batches)
     report["episodes"] = {"count": episodes,
                           "mean_length": float(np.mean([b["reward"].shape[1] - 1
@@ -212,7 +214,7 @@ def diagnose(agent: Agent, env: gym.Env, episodes: int = 3, states: int = 8,
                           "mean_return": float(np.mean([b["reward"][0, 1:].sum()
                                                         for b in batches]))}
     per_state = []
-    for i, (sim, obs, prev_state, first) in enumerate(kept):
+    for i, (sim, obs, prev_state, first) in enumerate(kept[t] for t in sorted(kept)):
         # the agent's posterior at this observation (what it acts from)
         _, st = agent.policy({k: v[None] for k, v in obs.items()}, prev_state, first)
         acts = _candidates(agent, candidates, rng)
