@@ -72,8 +72,8 @@ class Actor(nn.Module):
         self.discrete, self.act_dim, self.cfg = discrete, act_dim, cfg
         out = act_dim if discrete else 2 * act_dim
         # the reference's policy outscale: the first policy is near uniform (std near its
-        # top for continuous actions); at 1.0 the discrete actor started at 1.9 of 2.2 nats
-        # and collapsed onto one action within ~250 updates on every suite task
+        # top for continuous actions); at 1.0 the discrete actor started at 1.9 of 2.2 nats,
+        # with a random preference per state, and fell to the unimix floor sooner
         self.net = MLP(feat, cfg.units, cfg.mlp_layers, out=out, norm=cfg.norm,
                        outscale=0.01)
 
