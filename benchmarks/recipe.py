@@ -26,6 +26,8 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
+from microdreamer.cli import int_at_least
+
 try:
     from common import LAB_DATA, in_fresh_process, parser, write_result
     from training import QUICK_RUN, plot_success, preset, run
@@ -181,9 +183,9 @@ def main() -> None:
     p = parser("recipe", __doc__.splitlines()[0])
     p.add_argument("--tasks", default=",".join(TASKS),
                    help=f"comma-separated task names (default: all): {', '.join(TASKS)}")
-    p.add_argument("--budget", type=int, default=None,
+    p.add_argument("--budget", type=int_at_least(1), default=None,
                    help="env steps per task (default: each task's own)")
-    p.add_argument("--jobs", type=int, default=1, help="tasks trained at once")
+    p.add_argument("--jobs", type=int_at_least(1), default=1, help="tasks trained at once")
     p.add_argument("--runs", type=Path, default=None, help="keep the run folders here")
     p.add_argument("--collect", type=Path, default=None, metavar="RUNS",
                    help="no training: the table from the recipe-TASK run folders under RUNS "

@@ -41,6 +41,20 @@ def test_unknown_task_is_refused(capsys, monkeypatch):
     assert "unknown task(s) ['maze9']" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("flag, value", [("--budget", "0"), ("--budget", "-5"),
+                                         ("--jobs", "0")])
+def test_bad_counts_are_usage_errors(flag, value, capsys, monkeypatch, tmp_path):
+    # refused while parsing (--budget 0 used to mean each task's own budget), nothing trained
+    out = tmp_path / "recipe.json"
+    monkeypatch.setattr(sys, "argv", ["recipe.py", "--tasks", "maze2", flag, value,
+                                      "--out", str(out)])
+    with pytest.raises(SystemExit) as exit_info:
+        recipe.main()
+    assert exit_info.value.code == 2
+    assert f"argument {flag}: expected a whole number >= 1" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_recipe_quick_runs_as_written(tmp_path):
     # README: python benchmarks/recipe.py (here its --quick smoke form on one task)
     import json

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 DEFAULT_ENV = "microdreamer/Maze-v0"
@@ -513,8 +514,9 @@ file is one "error: ..." line, exit status 2, and nothing is created.
 """
 
 
-def _int_at_least(minimum: int):
-    """An argparse type: a whole number >= ``minimum``, else a usage error naming it."""
+def int_at_least(minimum: int) -> Callable[[str], int]:
+    """An argparse type: a whole number >= ``minimum``, else a usage error naming it (the
+    CLI's and the benchmarks' counts)."""
     def parse(text: str) -> int:
         try:
             value = int(text)
@@ -528,7 +530,7 @@ def _int_at_least(minimum: int):
     return parse
 
 
-_positive_int = _int_at_least(1)
+_positive_int = int_at_least(1)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -570,7 +572,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "imagined vs real returns per action (microdreamer/diagnose.py).")
     p.add_argument("run")
     p.add_argument("--episodes", type=_positive_int, default=3)
-    p.add_argument("--states", type=_int_at_least(0), default=8)
+    p.add_argument("--states", type=int_at_least(0), default=8)
     p.add_argument("--horizon", type=_positive_int, default=6)
     p.add_argument("--rollouts", type=_positive_int, default=8)
     p.add_argument("--seed", type=int, default=0)
