@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from microdreamer.cli import parse_overrides
+from microdreamer.cli import int_at_least, parse_overrides
 
 try:
     from common import parser, write_result
@@ -64,10 +64,11 @@ def main() -> None:
     started = time.time()
     p = parser("agent_maze", __doc__.splitlines()[0])
     p.add_argument("--config", default="default", help="training preset (default: make run's)")
-    p.add_argument("--cells", type=int, default=None, help="maze cells per side")
-    p.add_argument("--budget", type=int, default=None, help="env steps at most")
+    p.add_argument("--cells", type=int_at_least(1), default=None, help="maze cells per side")
+    p.add_argument("--budget", type=int_at_least(1), default=None, help="env steps at most")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: preset's)")
+    p.add_argument("--threads", type=int_at_least(1), default=None,
+                   help="torch threads (default: preset's)")
     p.add_argument("--resume", type=Path, default=None, metavar="RUN_DIR",
                    help="continue a run folder of this benchmark to --budget env steps; the "
                         "history and wall time include the earlier part")

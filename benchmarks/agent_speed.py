@@ -40,6 +40,7 @@ import torch
 
 from microdreamer.agent import Agent, AgentConfig
 from microdreamer.agent.runtime import cpu_bf16_supported
+from microdreamer.cli import int_at_least
 
 try:
     from common import (
@@ -369,7 +370,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--quick", action="store_true", help="smoke run (< 1 min)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--presets", default=None, help="comma list (default: all; quick: tiny)")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int_at_least(1), default=2)
     ap.add_argument("--no-sheeprl", action="store_true")
     ap.add_argument("--no-isa", action="store_true",
                     help="skip the per-ISA and busy-core rows")

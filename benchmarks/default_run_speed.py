@@ -33,6 +33,8 @@ import sys
 import tempfile
 import time
 
+from microdreamer.cli import int_at_least
+
 try:
     from common import (
         emulable_isas,
@@ -123,7 +125,8 @@ def run_one(config: str, isa: str, policy: str, load: str, updates: int) -> dict
 
 def main(argv: list[str] | None = None) -> None:
     ap = parser("default_run_speed", __doc__.splitlines()[0])
-    ap.add_argument("--updates", type=int, default=None, help="timed updates per config")
+    ap.add_argument("--updates", type=int_at_least(1), default=None,
+                    help="timed updates per config")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     updates = args.updates or (2 if args.quick else 12)

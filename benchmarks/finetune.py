@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from microdreamer.cli import int_at_least
+
 try:
     from common import parser, write_result
     from training import plot_success, preset, run
@@ -54,10 +56,11 @@ def main() -> None:
     p = parser("finetune", __doc__.splitlines()[0])
     p.add_argument("--run", type=Path, default=None,
                    help="a finished run of configs/default.yaml (default: train one here)")
-    p.add_argument("--budget", type=int, default=16_000, help="env steps per run at most")
+    p.add_argument("--budget", type=int_at_least(1), default=16_000,
+                   help="env steps per run at most")
     p.add_argument("--bias", type=float, default=100.0, help="extra +x bias, um/s")
-    p.add_argument("--eval-episodes", type=int, default=10)
-    p.add_argument("--eval-every", type=int, default=1000)
+    p.add_argument("--eval-episodes", type=int_at_least(1), default=10)
+    p.add_argument("--eval-every", type=int_at_least(1), default=1000)
     p.add_argument("--only", choices=("finetune", "scratch"), default=None)
     args = p.parse_args()
 

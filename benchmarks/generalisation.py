@@ -35,6 +35,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from microdreamer.cli import int_at_least
+
 try:
     from common import parser, write_result
     from training import QUICK_RUN, plot_success, preset, run
@@ -121,12 +123,15 @@ def main() -> None:
     started = time.time()
     p = parser("generalisation", __doc__.splitlines()[0])
     p.add_argument("--sizes", default="2x2,3x2,2x3", help="maze sizes COLSxROWS")
-    p.add_argument("--holdout", type=int, default=1, help="unseen mazes per size")
-    p.add_argument("--per-size", type=int, default=6, help="distinct mazes per size at most")
-    p.add_argument("--max-steps", type=int, default=80, help="episode limit")
-    p.add_argument("--budget", type=int, default=20_000, help="family training env steps")
-    p.add_argument("--finetune-budget", type=int, default=8_000)
-    p.add_argument("--episodes", type=int, default=20, help="evaluation episodes per maze")
+    p.add_argument("--holdout", type=int_at_least(1), default=1, help="unseen mazes per size")
+    p.add_argument("--per-size", type=int_at_least(1), default=6,
+                   help="distinct mazes per size at most")
+    p.add_argument("--max-steps", type=int_at_least(1), default=80, help="episode limit")
+    p.add_argument("--budget", type=int_at_least(1), default=20_000,
+                   help="family training env steps")
+    p.add_argument("--finetune-budget", type=int_at_least(1), default=8_000)
+    p.add_argument("--episodes", type=int_at_least(1), default=20,
+                   help="evaluation episodes per maze")
     p.add_argument("--scratch", action="store_true", help="also train from scratch on the "
                    "fine-tuning maze (same budget)")
     p.add_argument("--seed", type=int, default=0)

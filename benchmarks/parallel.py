@@ -21,6 +21,8 @@ from __future__ import annotations
 import importlib.util
 import time
 
+from microdreamer.cli import int_at_least
+
 try:
     from common import parser, write_result
     from training import plot_success, preset, run, wall_to
@@ -69,14 +71,15 @@ def main() -> None:
     started = time.time()
     p = parser("parallel", __doc__.splitlines()[0])
     p.add_argument("--env-rate", type=float, default=30.0, help="env steps per second")
-    p.add_argument("--budget", type=int, default=12_000, help="env steps at most")
+    p.add_argument("--budget", type=int_at_least(1), default=12_000, help="env steps at most")
     p.add_argument("--threshold", type=float, default=0.8)
     p.add_argument("--train-ratio", type=float, default=128.0, help="the sync loop's ratio")
     p.add_argument("--min-ratio", type=float, default=32.0)
     p.add_argument("--max-ratio", type=float, default=512.0)
-    p.add_argument("--cells", type=int, default=2)
+    p.add_argument("--cells", type=int_at_least(1), default=2)
     p.add_argument("--config", default="default", help="training preset (default: make run's)")
-    p.add_argument("--ray-actors", type=int, default=4, help="Ray env actors (0: no Ray row)")
+    p.add_argument("--ray-actors", type=int_at_least(0), default=4,
+                   help="Ray env actors (0: no Ray row)")
     p.add_argument("--ray-address", default=None, help="Ray cluster (default: a local Ray)")
     p.add_argument("--modes", default="sync,parallel,ray",
                    help="rows to run, sync always among them (default: all three)")

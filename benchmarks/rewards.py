@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 
 import microdreamer  # noqa: F401
+from microdreamer.cli import int_at_least
 from microdreamer.rewards import FORMS
 
 try:
@@ -50,10 +51,10 @@ def main() -> None:
 
     started = time.time()
     p = parser("rewards", __doc__.splitlines()[0])
-    p.add_argument("--steps", type=int, default=60_000)
-    p.add_argument("--seeds", type=int, default=2)
-    p.add_argument("--cells", type=int, default=3)
-    p.add_argument("--max-steps", type=int, default=150)
+    p.add_argument("--steps", type=int_at_least(1), default=60_000)
+    p.add_argument("--seeds", type=int_at_least(1), default=2)
+    p.add_argument("--cells", type=int_at_least(1), default=3)
+    p.add_argument("--max-steps", type=int_at_least(1), default=150)
     args = p.parse_args()
     if args.quick:
         args.steps, args.seeds = 2_048, 1

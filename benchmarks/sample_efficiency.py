@@ -38,6 +38,8 @@ from typing import Any
 
 import gymnasium as gym
 
+from microdreamer.cli import int_at_least
+
 try:
     from common import in_fresh_process, parser, write_result
     from recipe import MAZE2
@@ -373,25 +375,22 @@ def main() -> int:
     p.add_argument("--methods", default=None,
                    help=f"comma-separated methods (default: all): {', '.join(METHODS)}")
     p.add_argument("--seeds", default=None, help="training seeds (default 0,1,2; --quick 0,1)")
-    p.add_argument("--budget", type=int, default=None,
+    p.add_argument("--budget", type=int_at_least(1), default=None,
                    help="env steps per run (default: per env, "
                         + ", ".join(f"{k} {v['budget']}" for k, v in ENVS.items())
                         + f"; --quick {QUICK_RUN['total_steps']})")
-    p.add_argument("--eval-every", type=int, default=None,
+    p.add_argument("--eval-every", type=int_at_least(1), default=None,
                    help="env steps between evaluations (default: default.yaml's 1000; "
                         f"--quick {QUICK_EVAL_EVERY})")
-    p.add_argument("--eval-episodes", type=int, default=None,
+    p.add_argument("--eval-episodes", type=int_at_least(1), default=None,
                    help="episodes per evaluation (default: default.yaml's 20; --quick "
                         f"{QUICK_RUN['eval_episodes']})")
-    p.add_argument("--jobs", type=int, default=1, help="runs at once (the cores are split)")
+    p.add_argument("--jobs", type=int_at_least(1), default=1,
+                   help="runs at once (the cores are split)")
     p.add_argument("--runs", type=Path, default=None,
                    help="keep the agent's run folders here (default: deleted after each run)")
     p.add_argument("--one", nargs=3, default=None, help=argparse.SUPPRESS)  # the worker's run
     args = p.parse_args()
-    for flag in ("budget", "eval_every", "eval_episodes", "jobs"):
-        value = getattr(args, flag)
-        if value is not None and value < 1:
-            p.error(f"--{flag.replace('_', '-')} must be a positive integer, got {value}")
     threads = max(1, (os.cpu_count() or 2) // args.jobs)
     if args.one:  # a worker process: one run, its row on a RESULT line
         method, env, seed = args.one

@@ -41,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from microdreamer.cli import int_at_least
+
 try:
     from agent_speed import MATCHED
     from common import in_fresh_process, parser, sheeprl_python, write_result
@@ -233,11 +235,11 @@ def main(argv: list[str] | None = None) -> int:
     p = parser("standard_tasks", __doc__.splitlines()[0])
     p.add_argument("--tasks", default=",".join(TASKS), help=f"of {', '.join(TASKS)}")
     p.add_argument("--agents", default=",".join(AGENTS), help=f"of {', '.join(AGENTS)}")
-    p.add_argument("--budget", type=int, default=5000, help="env steps per run")
+    p.add_argument("--budget", type=int_at_least(1), default=5000, help="env steps per run")
     p.add_argument("--train-ratio", type=float, default=64.0,
                    help="replayed steps per env step, both agents (64: 1 update / 4 steps)")
-    p.add_argument("--prefill", type=int, default=1024, help="random env steps first")
-    p.add_argument("--num-envs", type=int, default=4)
+    p.add_argument("--prefill", type=int_at_least(0), default=1024, help="random env steps first")
+    p.add_argument("--num-envs", type=int_at_least(1), default=4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--one", default=None, help=argparse.SUPPRESS)  # worker: our run of a task
     args = p.parse_args(argv)

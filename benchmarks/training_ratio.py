@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import time
 
+from microdreamer.cli import int_at_least
+
 try:
     from common import parser, write_result
     from training import plot_success, preset, run, steps_to, wall_to
@@ -30,11 +32,12 @@ def main() -> None:
     p = parser("training_ratio", __doc__.splitlines()[0])
     p.add_argument("--ratios", type=float, nargs="+", default=[1, 10, 100, 1000])
     p.add_argument("--config", default="default", help="training preset (default: make run's)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (preset's if unset)")
+    p.add_argument("--threads", type=int_at_least(1), default=None,
+                   help="torch threads (preset's if unset)")
     p.add_argument("--env", default="microdreamer/Maze-v0")
-    p.add_argument("--cells", type=int, default=2)
-    p.add_argument("--max-steps", type=int, default=60)
-    p.add_argument("--budget", type=int, default=16_000, help="env steps per ratio")
+    p.add_argument("--cells", type=int_at_least(1), default=2)
+    p.add_argument("--max-steps", type=int_at_least(1), default=60)
+    p.add_argument("--budget", type=int_at_least(1), default=16_000, help="env steps per ratio")
     p.add_argument("--threshold", type=float, default=0.9)
     p.add_argument("--max-minutes", type=float, default=60.0,
                    help="wall-time cap per ratio (the largest ratios hit it first)")

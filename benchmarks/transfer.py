@@ -36,6 +36,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from common import LAB_CHIP, LAB_SESSIONS, parser, write_result  # noqa: E402
 from training import preset  # noqa: E402
 
+from microdreamer.cli import int_at_least  # noqa: E402
+
 DEFAULT_LOGS, DEFAULT_CHIP = LAB_SESSIONS, LAB_CHIP
 NAME = "transfer"
 THRESHOLD = 0.9
@@ -215,8 +217,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="a finished randomised run folder (default: train one here)")
     p.add_argument("--runs", type=Path, default=ROOT / "runs",
                    help="where a run trained here goes (runs/transfer-DATE)")
-    p.add_argument("--episodes", type=int, default=50, help="greedy episodes per physics")
-    p.add_argument("--total-steps", type=int, default=None,
+    p.add_argument("--episodes", type=int_at_least(1), default=50,
+                   help="greedy episodes per physics")
+    p.add_argument("--total-steps", type=int_at_least(1), default=None,
                    help="env steps of the training run (default: the default run's); "
                         "with --run: continue that run to this many")
     p.add_argument("--max-train-min", type=float, default=None,

@@ -19,6 +19,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from microdreamer.cli import int_at_least
+
 try:
     from common import parser, write_result
     from training import preset, run
@@ -33,7 +35,7 @@ def main() -> None:
     p = parser("twin", __doc__.splitlines()[0])
     p.add_argument("--run", type=Path, default=None,
                    help="a finished run of configs/default.yaml (default: train one here)")
-    p.add_argument("--episodes", type=int, default=40)
+    p.add_argument("--episodes", type=int_at_least(1), default=40)
     p.add_argument("--seed", type=int, default=1000)
     args = p.parse_args()
 

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from microdreamer.agent import Agent
+from microdreamer.cli import int_at_least
 
 try:
     from agent_speed import MATCHED, image_agent, label, make_batch, matched_config, precisions
@@ -172,7 +173,7 @@ def main(argv: list[str] | None = None) -> None:
     started = time.time()
     ap = parser("update_phases", __doc__.splitlines()[0])
     ap.add_argument("--sizes", default=",".join(MATCHED), help="comma list of MATCHED sizes")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int_at_least(1), default=2)
     ap.add_argument("--only", default=None, help=argparse.SUPPRESS)  # size:precision:updates
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)

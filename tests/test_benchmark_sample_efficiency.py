@@ -78,7 +78,7 @@ def test_every_env_trains_the_default_agent_on_one_schedule(env, tmp_path):
     (["--envs", "Maze-v9"], "--envs: unknown envs ['Maze-v9']: choose from Maze-v0"),
     (["--methods", "microdreamer,a2c"], "--methods: unknown methods ['a2c']: choose from"),
     (["--seeds", "0,x"], "--seeds '0,x': a comma list of integers"),
-    (["--budget", "0"], "--budget must be a positive integer"),
+    (["--budget", "0"], "argument --budget: expected a whole number >= 1, got 0"),
 ])
 def test_bad_arguments_exit_with_a_clear_message(argv, message, capsys, monkeypatch):
     monkeypatch.setattr(sys, "argv", ["sample_efficiency.py", *argv])
