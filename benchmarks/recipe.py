@@ -12,7 +12,10 @@ which has none). Headline: ``tasks_solved_with_defaults`` (the task's goal reach
 the budget: greedy success >= 0.9, or the return), ``tasks``, and per task
 ``steps_to_goal`` (``steps_to_90`` for the success tasks) or the best success / return at
 the budget, beside the best per-task config found so far where there is one
-(``configs/maze4.yaml``: its own run).
+(``configs/maze4.yaml``: its own run). Each row also holds the task's references on the
+episodes of one evaluation (``microdreamer.baselines.reference_scores``: random actions, every
+PZT off, the geodesic planner) beside the agent's final greedy return: a run that scores
+the "off" return has learned to stay still.
 """
 
 from __future__ import annotations
@@ -68,6 +71,7 @@ TASKS: dict[str, dict[str, Any]] = {
 SUCCESS_GOAL = ("success", 0.9)
 GOAL_KEYS = {"success": "eval/success_rate", "return": "eval/return"}
 EVALS_PER_RUN = 16
+EVAL_SEED = 10_000  # the trainer evaluates at step S with seeds 10_000 + S + episode
 
 
 def task_config(name: str, budget: int | None, threads: int, quick: bool = False
@@ -98,7 +102,27 @@ def goal_columns(name: str, hist: list[dict]) -> dict:
            f"final_{kind}": values[-1][1] if values else None}
     if kind == "success":
         out["steps_to_90"] = reached
+        returns = [h[GOAL_KEYS["return"]] for h in hist if GOAL_KEYS["return"] in h]
+        out["final_return"] = returns[-1] if returns else None  # beside the references'
     return out
+
+
+def reference_columns(name: str, cfg: dict[str, Any]) -> dict[str, dict[str, float]]:
+    """Random actions, every PZT off and the geodesic planner (those that apply) on task
+    ``name``'s env, over as many episodes as one of its evaluations, from the trainer's
+    first evaluation seed: an agent whose greedy return is the "off" one has learned to
+    stay still. A task with a return goal gets the return only."""
+    from microdreamer.baselines import reference_scores
+    from microdreamer.train import TrainConfig, make_env
+
+    env = make_env(TrainConfig(**cfg))
+    try:
+        scores = reference_scores(env, episodes=cfg["eval_episodes"], seed=EVAL_SEED)
+    finally:
+        env.close()
+    if TASKS[name].get("goal", SUCCESS_GOAL)[0] == "return":
+        scores = {k: {"return": s["return"]} for k, s in scores.items()}
+    return scores
 
 
 def run_one(name: str, budget: int | None, threads: int, out_dir: Path | None,
@@ -110,7 +134,7 @@ def run_one(name: str, budget: int | None, threads: int, out_dir: Path | None,
     return {"task": name, "env": cfg["env"], "env_kwargs": cfg["env_kwargs"],
             "budget": cfg["total_steps"], **goal_columns(name, hist),
             "updates": summary["updates"], "wall_s": round(summary["wall_s"], 1),
-            "history": hist}
+            "references": reference_columns(name, cfg), "history": hist}
 
 
 def row_from_run(name: str, run_dir: Path) -> dict:
@@ -135,7 +159,8 @@ def row_from_run(name: str, run_dir: Path) -> dict:
             "budget": cfg["total_steps"], **goal,
             "updates": records[-1].get("updates"), "env_steps": steps,
             "finished": reached is not None or steps >= cfg["total_steps"],
-            "wall_s": round(records[-1]["time"] - start, 1), "history": hist}
+            "wall_s": round(records[-1]["time"] - start, 1),
+            "references": reference_columns(name, cfg), "history": hist}
 
 
 def report(args: argparse.Namespace, rows: list[dict], started: float) -> None:
@@ -143,12 +168,16 @@ def report(args: argparse.Namespace, rows: list[dict], started: float) -> None:
     for row in rows:
         row["best_known"] = best_known(row["task"])
     print(f"{'task':18s} {'goal':>15s} {'budget':>7s} {'steps_to_goal':>13s} {'best':>7s} "
-          f"{'wall min':>8s}")
+          f"{'wall min':>8s}   final greedy return; random / off / planner: success, return")
     for r in rows:
         best = r.get("best_success", r.get("best_return"))
         best = "-" if best is None else f"{best:.2f}"
+        final = r.get("final_return")
+        refs = " / ".join(f"{s['success_rate']:.2f}, {s['return']:.1f}" if "success_rate" in s
+                          else f"{s['return']:.1f}" for s in r.get("references", {}).values())
         print(f"{r['task']:18s} {r['goal']:>15s} {r['budget']:7d} "
-              f"{str(r['steps_to_goal']):>13s} {best:>7s} {r['wall_s'] / 60:8.1f}")
+              f"{str(r['steps_to_goal']):>13s} {best:>7s} {r['wall_s'] / 60:8.1f}   "
+              f"{'-' if final is None else f'{final:.1f}'}; {refs}")
     headline = {"tasks_solved_with_defaults": sum(r["steps_to_goal"] is not None for r in rows),
                 "tasks": len(rows),
                 "steps_to_goal": {r["task"]: r["steps_to_goal"] for r in rows},

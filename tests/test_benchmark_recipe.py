@@ -78,3 +78,7 @@ def test_recipe_quick_runs_as_written(tmp_path):
     collected = json.loads(again.read_text())["detail"]["tasks"][0]
     assert collected["finished"] and collected["updates"] == row["updates"]
     assert [h["step"] for h in collected["history"]] == [h["step"] for h in row["history"]]
+    # the references are scored on the same episodes either way, beside the agent's return
+    assert list(row["references"]) == ["random", "off", "planner"]
+    assert collected["references"] == row["references"]
+    assert row["final_return"] == row["history"][-1]["eval/return"]

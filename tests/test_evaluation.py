@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 
 import microdreamer  # noqa: F401 - registers the environments
-from microdreamer.baselines import OffPolicy, PlannerPolicy, RandomPolicy, run_planner
+from microdreamer.baselines import (
+    OffPolicy,
+    PlannerPolicy,
+    RandomPolicy,
+    reference_scores,
+    run_planner,
+)
 from microdreamer.envs import MicroRobotEnv
 from microdreamer.evaluation import AgentPolicy, evaluate_policy, path_efficiency
 
@@ -138,6 +144,20 @@ def test_plain_box_env_works_without_path_efficiency():
         evaluate_policy(env, OffPolicy(), episodes=1)
     with pytest.raises(TypeError, match="MicroRobotEnv"):
         evaluate_policy(env, PlannerPolicy(), episodes=1)
+
+
+def test_reference_scores_are_the_controllers_that_apply_on_the_same_episodes():
+    env = tiny_maze(max_steps=40)
+    scores = reference_scores(env, episodes=3, seed=7)
+    assert list(scores) == ["random", "off", "planner"]
+    for name, policy in (("random", RandomPolicy(7)), ("off", OffPolicy()),
+                         ("planner", PlannerPolicy())):
+        r = evaluate_policy(env, policy, episodes=3, seed=7)
+        assert scores[name] == {k: round(r[k], 3) for k in ("success_rate", "return",
+                                                             "collisions")}
+    assert scores["planner"]["success_rate"] > scores["random"]["success_rate"]
+    # a standard env: no PZTs to switch off, no layout to plan in
+    assert list(reference_scores(gym.make("CartPole-v1"), episodes=2)) == ["random"]
 
 
 def test_frames_and_bad_inputs():

@@ -8,12 +8,12 @@ Every one is a :class:`microdreamer.evaluation.Policy`, scored with
 from typing import Any
 
 from .planner import GeodesicPlanner, run_planner
-from .simple import OffPolicy, PlannerPolicy, RandomPolicy
+from .simple import OffPolicy, PlannerPolicy, RandomPolicy, reference_scores
 
 _LAZY = {"SB3Policy", "SB3Run", "train_sb3"}
 
 __all__ = ["GeodesicPlanner", "OffPolicy", "PlannerPolicy", "RandomPolicy", "SB3Policy",
-           "SB3Run", "run_planner", "train_sb3"]
+           "SB3Run", "reference_scores", "run_planner", "train_sb3"]
 
 
 def __getattr__(name: str) -> Any:

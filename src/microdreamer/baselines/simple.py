@@ -122,3 +122,29 @@ class PlannerPolicy:
         from ..envs import simulated
 
         return self.planner.act(simulated(env))
+
+
+def reference_scores(env: gym.Env, episodes: int = 20, seed: int = 0
+                     ) -> dict[str, dict[str, float]]:
+    """What a learner on ``env`` is judged against, on the same episodes (reset with
+    ``seed + ep``, as :func:`~microdreamer.evaluation.evaluate_policy` does): random
+    actions (the floor), every PZT off (microdreamer envs only: a policy that learned to
+    stay still scores this) and the geodesic planner (simulated envs only: the ceiling).
+
+    Returns, per controller that applies, its ``success_rate``, mean ``return`` and
+    ``collisions`` per episode (NaN values, a standard env's collisions, are left out).
+    """
+    from ..envs import simulated
+    from ..evaluation import evaluate_policy
+
+    controllers: dict[str, Any] = {"random": RandomPolicy(seed=seed)}
+    if isinstance(getattr(env.unwrapped, "actions", None), ActionMap):
+        controllers["off"] = OffPolicy()
+    if simulated(env) is not None:
+        controllers["planner"] = PlannerPolicy()
+    scores = {}
+    for name, policy in controllers.items():
+        r = evaluate_policy(env, policy, episodes=episodes, seed=seed)
+        scores[name] = {k: round(float(r[k]), 3) for k in ("success_rate", "return", "collisions")
+                        if np.isfinite(r[k])}
+    return scores
