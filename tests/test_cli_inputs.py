@@ -332,6 +332,18 @@ def test_resume_overrides_merge_into_the_saved_config(trained, tmp_path, capsys)
     assert "continues that run's env" in _error_line(capsys)
 
 
+def test_a_resumed_budget_is_kept_for_the_next_resume(trained, tmp_path, capsys):
+    # resumed to a larger budget, then resumed again without it (after a crash, say): the
+    # second resume continues to the new budget (it used to read the first session's 48)
+    run = _copy(trained, tmp_path)
+    assert main(["train", "--resume", str(run), "total_steps=72"]) == 0
+    saved = yaml.safe_load((run / "config.yaml").read_text())["train"]
+    assert saved["total_steps"] == 72 and saved["run_dir"] == str(run)
+    capsys.readouterr()
+    assert main(["train", "--resume", str(run), "--dry-run"]) == 0
+    assert _dry_run_config(capsys)["total_steps"] == 72
+
+
 @pytest.mark.parametrize("damage", ["truncated", "random"])
 @pytest.mark.parametrize("command", ["eval", "play"])
 def test_damaged_checkpoint_is_one_clear_message(damage, command, trained, tmp_path, capsys):

@@ -488,6 +488,10 @@ class Trainer:
         self._last_ckpt = 0   # index of the last checkpoint_every period saved
         if resume:
             self._resume()
+            # what the run continues with (a new total_steps=...) is what a later --resume
+            # or a reader of the folder must see, not the first session's config
+            self.run.write_config({"train": dataclasses.asdict(cfg),
+                                   "agent": self.agent_cfg.to_dict()})
         else:
             if len(self.replay):
                 raise FileExistsError(f"{self.run.replay_dir} already holds a replay: resume "
