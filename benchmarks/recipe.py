@@ -137,6 +137,20 @@ def run_one(name: str, budget: int | None, threads: int, out_dir: Path | None,
             "references": reference_columns(name, cfg), "history": hist}
 
 
+def training_clock(records: list[dict], num_envs: int) -> list[float]:
+    """Seconds of training up to each metrics record. A run continued later with
+    ``microdreamer train --resume`` has a pause in its records: a gap of over a minute in
+    which at most one step of its ``num_envs`` envs was taken (the resume's first step)
+    is not counted."""
+    clock, total = [0.0], 0.0
+    for a, b in zip(records, records[1:], strict=False):
+        gap = b["time"] - a["time"]
+        if not (gap > 60 and b["step"] - a["step"] <= num_envs):
+            total += gap
+        clock.append(total)
+    return clock
+
+
 def row_from_run(name: str, run_dir: Path) -> dict:
     """A task's row from its run folder (``--collect``: a suite stopped part-way, or runs
     trained elsewhere); ``finished`` says whether it reached 90% or its budget."""
@@ -148,10 +162,10 @@ def row_from_run(name: str, run_dir: Path) -> dict:
     records = read_metrics(run_dir / "metrics.jsonl")
     if not records:
         raise SystemExit(f"{run_dir}: no metrics yet")
-    start = records[0]["time"]
-    hist = [{"step": m["step"], "wall_s": round(m["time"] - start, 1),
+    clock = training_clock(records, cfg["num_envs"])
+    hist = [{"step": m["step"], "wall_s": round(s, 1),
              **{k: m[k] for k in GOAL_KEYS.values() if k in m}}
-            for m in records if "eval/success_rate" in m]
+            for m, s in zip(records, clock, strict=True) if "eval/success_rate" in m]
     steps = records[-1]["step"]
     goal = goal_columns(name, hist)
     reached = goal["steps_to_goal"]
@@ -159,7 +173,7 @@ def row_from_run(name: str, run_dir: Path) -> dict:
             "budget": cfg["total_steps"], **goal,
             "updates": records[-1].get("updates"), "env_steps": steps,
             "finished": reached is not None or steps >= cfg["total_steps"],
-            "wall_s": round(records[-1]["time"] - start, 1),
+            "wall_s": round(clock[-1], 1),
             "references": reference_columns(name, cfg), "history": hist}
 
 

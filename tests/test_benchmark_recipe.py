@@ -82,3 +82,15 @@ def test_recipe_quick_runs_as_written(tmp_path):
     assert list(row["references"]) == ["random", "off", "planner"]
     assert collected["references"] == row["references"]
     assert row["final_return"] == row["history"][-1]["eval/return"]
+
+
+def test_a_resumed_runs_pause_is_not_training_time():
+    # records every 1,000 env steps of 8 envs; the run ended at 2,000 and was resumed with
+    # --resume an hour later (its first record: one vector step on)
+    times = [0.0, 100.0, 200.0, 3800.0, 3900.0]
+    steps = [0, 1000, 2000, 2008, 3000]
+    records = [{"time": t, "step": s} for t, s in zip(times, steps, strict=True)]
+    assert recipe.training_clock(records, num_envs=8) == [0.0, 100.0, 200.0, 200.0, 300.0]
+    # a slow stretch that still steps is training time
+    records[3]["step"] = 2500
+    assert recipe.training_clock(records, num_envs=8)[-1] == 3900.0
