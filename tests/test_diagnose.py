@@ -11,7 +11,7 @@ import torch
 
 import microdreamer  # noqa: F401  (registers the environments)
 from microdreamer.agent import Agent, AgentConfig
-from microdreamer.diagnose import _auc, _real_return, diagnose, summary_lines
+from microdreamer.diagnose import _actor_report, _auc, _real_return, diagnose, summary_lines
 
 SMALL = dict(deter=64, hidden=32, units=32, cnn_depth=4, classes=4, stoch=4, blocks=2,
              warmup=0, encoder_keys=("agent_xy", "target_xy"),
@@ -45,6 +45,24 @@ def test_untrained_model_predicts_zero_reward_and_no_return_ranking():
     assert im["first_reward"]["abs_error"] > 0
     assert all(np.isfinite(s["real"]).all() for s in im["per_state"])
     assert any("imagined vs real" in line for line in summary_lines(report))
+    # the actor's probabilities at each state, and how its choice ranks
+    probs = im["per_state"][0]["policy"]
+    assert len(probs) == env.action_space.n and sum(probs) == pytest.approx(1.0, abs=1e-5)
+    assert im["actor"]["states"] == 2 and im["actor"]["regret"] >= 0
+    assert any("actor's most probable action" in line for line in summary_lines(report))
+
+
+def test_actor_report_ranks_the_most_probable_action():
+    per_state = [
+        # picks action 1: the model's best and the real best, no regret
+        {"model": [0.0, 1.0, 0.5], "real": [0.1, 0.9, 0.2], "policy": [0.2, 0.7, 0.1]},
+        # picks action 0 (staying still, say): the model prefers 2, the real best is 2
+        {"model": [0.3, 0.1, 0.6], "real": [0.2, 0.0, 0.5], "policy": [0.8, 0.1, 0.1]},
+    ]
+    actor = _actor_report(per_state)
+    assert actor == {"states": 2, "picks_model_best": 1, "picks_real_best": 1,
+                     "regret": pytest.approx(0.15)}
+    assert _actor_report([{**per_state[0], "policy": None}]) is None  # continuous actions
 
 
 def test_real_return_is_the_discounted_sum_of_reseeded_copies():

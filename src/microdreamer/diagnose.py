@@ -22,6 +22,10 @@ Three checks on fresh episodes of the agent's own (sampled) policy:
   states and actions): the model's prediction against the real mean over the copies, i.e.
   the expected reward. Under a latency longer than a step (the bench's 5 frames at 4
   frames a step) it is settled by the commands already sent, whatever the action tried.
+  With discrete actions, ``actor`` says whether the policy takes the action that is best
+  by these returns: in how many states its most probable action is the model's best and
+  the real best, and its mean ``regret`` (the real best return less that of its action).
+  A good model (high correlation) with a large regret is an actor that does not use it.
 
 This is how the maze's learning problem was found (``README`` and the issue notes): at a
 reconstruction scale of 1 the vector model kept ~6 px of position and imagined returns
@@ -178,6 +182,30 @@ def _real_return(agent: Agent, env: gym.Env, state: dict, action: np.ndarray, ho
     return total / rollouts, first / rollouts
 
 
+@torch.no_grad()
+def _policy_probs(agent: Agent, state: dict) -> list[float] | None:
+    """The actor's probability of each discrete action at ``state`` (None: continuous)."""
+    if not agent.actor.discrete:
+        return None
+    feat = agent.wm.feat(state["deter"], state["stoch"])
+    return agent.actor.dist(feat)[0].exp()[0].tolist()
+
+
+def _actor_report(per_state: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """How the actor's most probable action ranks by the model's and the real returns."""
+    rows = [s for s in per_state if s["policy"] is not None]
+    if not rows:
+        return None
+    picks = [int(np.argmax(s["policy"])) for s in rows]
+    return {"states": len(rows),
+            "picks_model_best": sum(p == int(np.argmax(s["model"]))
+                                    for p, s in zip(picks, rows, strict=True)),
+            "picks_real_best": sum(p == int(np.argmax(s["real"]))
+                                   for p, s in zip(picks, rows, strict=True)),
+            "regret": float(np.mean([max(s["real"]) - s["real"][p]
+                                     for p, s in zip(picks, rows, strict=True)]))}
+
+
 def _corr(a: list[float], b: list[float]) -> float | None:
     # a spread below 1e-6 reward units is float rounding (an untrained, zero-initialised
     # reward head predicts ~1e-7), not a ranking of the actions
@@ -226,7 +254,8 @@ def diagnose(agent: Agent, env: gym.Env, episodes: int = 3, states: int = 8,
                           "corr": _corr(model, real),
                           "abs_error": float(np.mean(np.abs(np.subtract(model, real)))),
                           "first_reward_model": list(model_r),
-                          "first_reward_real": list(real_r)})
+                          "first_reward_real": list(real_r),
+                          "policy": _policy_probs(agent, st)})
     corrs = [s["corr"] for s in per_state if s["corr"] is not None]
     pooled_model = [r for s in per_state for r in s["first_reward_model"]]
     pooled_real = [r for s in per_state for r in s["first_reward_real"]]
@@ -240,6 +269,7 @@ def diagnose(agent: Agent, env: gym.Env, episodes: int = 3, states: int = 8,
                          "abs_error": (float(np.mean(np.abs(np.subtract(pooled_model,
                                                                          pooled_real))))
                                        if per_state else None)},
+        "actor": _actor_report(per_state),
         "per_state": per_state}
     return report
 
@@ -266,4 +296,10 @@ def summary_lines(report: dict[str, Any]) -> list[str]:
         corr = "n/a" if fr["corr"] is None else f"{fr['corr']:+.2f}"
         lines.append(f"first-step reward, predicted vs real mean over the copies: "
                      f"correlation {corr}, mean abs error {fr['abs_error']:.3f}")
+        actor = im.get("actor")
+        if actor:
+            lines.append(f"actor's most probable action: the model's best in "
+                         f"{actor['picks_model_best']} of {actor['states']} states, the real "
+                         f"best in {actor['picks_real_best']}; real {im['horizon']}-step "
+                         f"return below the best by {actor['regret']:.3f}")
     return lines
