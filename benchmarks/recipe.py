@@ -26,6 +26,7 @@ import os
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -71,7 +72,6 @@ TASKS: dict[str, dict[str, Any]] = {
 SUCCESS_GOAL = ("success", 0.9)
 GOAL_KEYS = {"success": "eval/success_rate", "return": "eval/return"}
 EVALS_PER_RUN = 16
-EVAL_SEED = 10_000  # the trainer evaluates at step S with seeds 10_000 + S + episode
 
 
 def task_config(name: str, budget: int | None, threads: int, quick: bool = False
@@ -113,7 +113,7 @@ def reference_columns(name: str, cfg: dict[str, Any]) -> dict[str, dict[str, flo
     first evaluation seed: an agent whose greedy return is the "off" one has learned to
     stay still. A task with a return goal gets the return only."""
     from microdreamer.baselines import reference_scores
-    from microdreamer.train import TrainConfig, make_env
+    from microdreamer.train import EVAL_SEED, TrainConfig, make_env
 
     env = make_env(TrainConfig(**cfg))
     try:
@@ -143,7 +143,7 @@ def training_clock(records: list[dict], num_envs: int) -> list[float]:
     which at most one step of its ``num_envs`` envs was taken (the resume's first step)
     is not counted."""
     clock, total = [0.0], 0.0
-    for a, b in zip(records, records[1:], strict=False):
+    for a, b in pairwise(records):
         gap = b["time"] - a["time"]
         if not (gap > 60 and b["step"] - a["step"] <= num_envs):
             total += gap

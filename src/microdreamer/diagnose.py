@@ -196,14 +196,11 @@ def _actor_report(per_state: list[dict[str, Any]]) -> dict[str, Any] | None:
     rows = [s for s in per_state if s["policy"] is not None]
     if not rows:
         return None
-    picks = [int(np.argmax(s["policy"])) for s in rows]
+    picks = [(int(np.argmax(s["policy"])), s) for s in rows]
     return {"states": len(rows),
-            "picks_model_best": sum(p == int(np.argmax(s["model"]))
-                                    for p, s in zip(picks, rows, strict=True)),
-            "picks_real_best": sum(p == int(np.argmax(s["real"]))
-                                   for p, s in zip(picks, rows, strict=True)),
-            "regret": float(np.mean([max(s["real"]) - s["real"][p]
-                                     for p, s in zip(picks, rows, strict=True)]))}
+            "picks_model_best": sum(p == int(np.argmax(s["model"])) for p, s in picks),
+            "picks_real_best": sum(p == int(np.argmax(s["real"])) for p, s in picks),
+            "regret": float(np.mean([max(s["real"]) - s["real"][p] for p, s in picks]))}
 
 
 def _corr(a: list[float], b: list[float]) -> float | None:

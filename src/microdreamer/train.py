@@ -41,6 +41,7 @@ from .runs import CheckpointError, RunDir, plot_curves, write_gif
 
 WARMUP_UPDATES = 3  # updates per process left out of the timing (see Trainer)
 ACTION_KEYS = ("action", "reward", "is_first", "is_terminal")
+EVAL_SEED = 10_000  # the evaluation at env step S resets episode e with EVAL_SEED + S + e
 
 
 @dataclass
@@ -490,15 +491,13 @@ class Trainer:
             self._resume()
             # what the run continues with (a new total_steps=...) is what a later --resume
             # or a reader of the folder must see, not the first session's config
-            self.run.write_config({"train": dataclasses.asdict(cfg),
-                                   "agent": self.agent_cfg.to_dict()})
+            self._write_config()
         else:
             if len(self.replay):
                 raise FileExistsError(f"{self.run.replay_dir} already holds a replay: resume "
                                       f"with `microdreamer train --resume {self.run.path}` or "
                                       "choose another run name")
-            self.run.write_config({"train": dataclasses.asdict(cfg),
-                                   "agent": self.agent_cfg.to_dict()})
+            self._write_config()
             if cfg.seed_replay:
                 n = self.replay.seed_from(cfg.seed_replay)
                 print(f"seeded the replay with {n} steps from {cfg.seed_replay}")
@@ -507,6 +506,10 @@ class Trainer:
         self.run.record_machine(env_step=self.env_steps, device=str(self.device),
                                 threads=cfg.threads)
         self.logger = self.run.logger()
+
+    def _write_config(self) -> None:
+        self.run.write_config({"train": dataclasses.asdict(self.cfg),
+                               "agent": self.agent_cfg.to_dict()})
 
     # ------------------------------------------------------------------ state
     def checkpoint_state(self) -> dict[str, Any]:
@@ -579,7 +582,7 @@ class Trainer:
             return None
         self._last_eval = self.env_steps // cfg.eval_every
         gif = self.run.gifs_dir / f"eval_{self.env_steps:08d}.gif"
-        result = evaluate(self.agent, cfg, cfg.eval_episodes, seed=10_000 + self.env_steps,
+        result = evaluate(self.agent, cfg, cfg.eval_episodes, seed=EVAL_SEED + self.env_steps,
                           gif_path=gif)
         result["updates"] = self.updates
         result["train_ratio_achieved"] = self.achieved_ratio()

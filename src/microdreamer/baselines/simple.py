@@ -75,15 +75,19 @@ class OffPolicy:
         self._action: int | np.ndarray | None = None
 
     @staticmethod
+    def applies(env: gym.Env) -> bool:
+        """Whether ``env``'s actions drive PZTs (so that "all off" means something)."""
+        return isinstance(getattr(env.unwrapped, "actions", None), ActionMap)
+
+    @staticmethod
     def action_for(env: gym.Env) -> int | np.ndarray:
         """The all-off action of ``env``; TypeError for envs without PZT actions."""
-        actions = getattr(env.unwrapped, "actions", None)
-        if not isinstance(actions, ActionMap):
+        if not OffPolicy.applies(env):
             raise TypeError(f"OffPolicy needs a microdreamer env (its actions drive PZTs: "
                             f"MicroRobotEnv or the bench env); {type(env.unwrapped).__name__} "
                             "has no 'all PZTs off' action: use RandomPolicy or a zero "
                             "action of your own there")
-        return off_action(actions)
+        return off_action(env.unwrapped.actions)
 
     def reset(self, env: gym.Env, obs: Any) -> None:
         """Find the env's off action."""
@@ -138,7 +142,7 @@ def reference_scores(env: gym.Env, episodes: int = 20, seed: int = 0
     from ..evaluation import evaluate_policy
 
     controllers: dict[str, Any] = {"random": RandomPolicy(seed=seed)}
-    if isinstance(getattr(env.unwrapped, "actions", None), ActionMap):
+    if OffPolicy.applies(env):
         controllers["off"] = OffPolicy()
     if simulated(env) is not None:
         controllers["planner"] = PlannerPolicy()
