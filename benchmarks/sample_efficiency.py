@@ -17,9 +17,10 @@ Headline: ``steps_to_90`` (per env and method: the mean over seeds of the first 
 whose greedy success was >= 0.9; null unless every seed reached it within the budget, with
 ``reached: k/n``), ``best_success`` (mean, min, max over seeds) and
 ``fewer_steps_than_model_free`` (per env: the best model-free method's steps_to_90 over
-microdreamer's; null when either never reached it). Each run is its own process
-(``--jobs`` at a time, the cores split); the JSON and PNG are written after every finished
-run, so a suite stopped part-way keeps what finished.
+microdreamer's; null when either never reached it). ``--agent-seeds`` gives the agent
+fewer seeds than the model-free learners where a CPU cannot afford three. Each run is its
+own process (``--jobs`` at a time, the cores split); the JSON and PNG are written after
+every finished run, so a suite stopped part-way keeps what finished.
 """
 
 from __future__ import annotations
@@ -318,7 +319,8 @@ def plot(rows: list[dict], envs: list[str], methods: list[str], path: Path) -> N
 
 
 def report(args: argparse.Namespace, rows: list[dict], failed: list[dict], plan: list[tuple],
-           envs: list[str], methods: list[str], seeds: list[int], started: float) -> None:
+           envs: list[str], methods: list[str], seeds: list[int], agent_seeds: list[int],
+           started: float) -> None:
     """Print the table; write the JSON and the PNG (after every finished run)."""
     head = headline(rows, envs, methods)
     print_table(rows, head)
@@ -327,7 +329,7 @@ def report(args: argparse.Namespace, rows: list[dict], failed: list[dict], plan:
     detail = {"envs": {e: {"env_id": NAMESPACE + ENVS[e]["env"],
                            "env_kwargs": ENVS[e]["env_kwargs"], **schedule(args, e)}
                        for e in envs},
-              "methods": methods, "seeds": seeds, "notes": NOTES,
+              "methods": methods, "seeds": seeds, "agent_seeds": agent_seeds, "notes": NOTES,
               "pending": [list(p) for p in plan if p not in done
                           and p not in {(f["method"], f["env"], f["seed"]) for f in failed}],
               "failed": failed, "runs": rows}
@@ -352,17 +354,30 @@ def choose(p: argparse.ArgumentParser, text: str | None, options: tuple[str, ...
     return list(dict.fromkeys(lower[n.lower()] for n in names))
 
 
-def seeds_of(p: argparse.ArgumentParser, text: str | None, quick: bool) -> list[int]:
+def seeds_of(p: argparse.ArgumentParser, text: str | None, quick: bool,
+             flag: str = "--seeds") -> list[int]:
     """The training seeds (default 0,1,2; --quick 0,1)."""
     if text is None:
         return [0, 1] if quick else [0, 1, 2]
     try:
         seeds = [int(s) for s in text.split(",") if s.strip()]
     except ValueError:
-        p.error(f"--seeds {text!r}: a comma list of integers, e.g. 0,1,2")
+        p.error(f"{flag} {text!r}: a comma list of integers, e.g. 0,1,2")
     if not seeds:
-        p.error("--seeds: give at least one seed, e.g. 0,1,2")
+        p.error(f"{flag}: give at least one seed, e.g. 0,1,2")
     return list(dict.fromkeys(seeds))
+
+
+def plan_of(envs: list[str], methods: list[str], seeds: list[int],
+            agent_seeds: list[int]) -> list[tuple[str, str, int | None]]:
+    """The (method, env, seed) runs: the untrained lines first (seconds), then seed by seed,
+    so that a stopped suite has whole seeds; microdreamer trains on ``agent_seeds``."""
+    plan: list[tuple[str, str, int | None]] = [(m, e, None) for e in envs for m in methods
+                                               if m in UNTRAINED]
+    plan += [(m, e, s) for s in dict.fromkeys(seeds + agent_seeds) for e in envs
+             for m in methods if m not in UNTRAINED
+             and s in (agent_seeds if m == "microdreamer" else seeds)]
+    return plan
 
 
 def main() -> int:
@@ -375,6 +390,9 @@ def main() -> int:
     p.add_argument("--methods", default=None,
                    help=f"comma-separated methods (default: all): {', '.join(METHODS)}")
     p.add_argument("--seeds", default=None, help="training seeds (default 0,1,2; --quick 0,1)")
+    p.add_argument("--agent-seeds", default=None,
+                   help="microdreamer's training seeds (default: --seeds): one agent run "
+                        "costs some 30 SB3 runs on a CPU, so a short suite may give it fewer")
     p.add_argument("--budget", type=int_at_least(1), default=None,
                    help="env steps per run (default: per env, "
                         + ", ".join(f"{k} {v['budget']}" for k, v in ENVS.items())
@@ -401,13 +419,13 @@ def main() -> int:
                   "envs")
     methods = choose(p, args.methods, METHODS, METHODS, "methods")
     seeds = seeds_of(p, args.seeds, args.quick)
+    agent_seeds = seeds if args.agent_seeds is None else seeds_of(p, args.agent_seeds,
+                                                                   args.quick, "--agent-seeds")
     wanted = [m for m in methods if m in MODEL_FREE]
     if wanted and importlib.util.find_spec("stable_baselines3") is None:
         p.error(f"methods {wanted} need Stable-Baselines3, which is not installed: "
                 "pip install 'microdreamer[baselines]' (or leave them out of --methods)")
-    # the untrained lines first (seconds), then seed by seed: a stopped suite has whole seeds
-    plan = [(m, e, None) for e in envs for m in methods if m in UNTRAINED]
-    plan += [(m, e, s) for s in seeds for e in envs for m in methods if m not in UNTRAINED]
+    plan = plan_of(envs, methods, seeds, agent_seeds)
 
     def one(job: tuple) -> dict:
         method, env, seed = job
@@ -434,7 +452,7 @@ def main() -> int:
                                "error": f"{type(err).__name__}: {str(err)[-2000:]}"})
                 print(f"[{NAME}] {method} on {env} (seed {seed}) failed: {err}", flush=True)
             rows.sort(key=lambda r: plan.index((r["method"], r["env"], r["seed"])))
-            report(args, rows, failed, plan, envs, methods, seeds, started)
+            report(args, rows, failed, plan, envs, methods, seeds, agent_seeds, started)
     return 1 if failed else 0
 
 

@@ -78,6 +78,7 @@ def test_every_env_trains_the_default_agent_on_one_schedule(env, tmp_path):
     (["--envs", "Maze-v9"], "--envs: unknown envs ['Maze-v9']: choose from Maze-v0"),
     (["--methods", "microdreamer,a2c"], "--methods: unknown methods ['a2c']: choose from"),
     (["--seeds", "0,x"], "--seeds '0,x': a comma list of integers"),
+    (["--agent-seeds", ""], "--agent-seeds: give at least one seed"),
     (["--budget", "0"], "argument --budget: expected a whole number >= 1, got 0"),
 ])
 def test_bad_arguments_exit_with_a_clear_message(argv, message, capsys, monkeypatch):
@@ -116,3 +117,14 @@ def test_quick_run_on_one_env_with_every_method(tmp_path):
     assert by[("microdreamer", 0)]["updates"] > 0
     png = out.with_suffix(".png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_the_agent_can_train_on_fewer_seeds_than_the_model_free_learners():
+    plan = se.plan_of(["maze2"], ["microdreamer", "ppo", "random"], [0, 1, 2], [0])
+    assert plan[0] == ("random", "maze2", None)
+    assert [s for m, _, s in plan if m == "microdreamer"] == [0]
+    assert [s for m, _, s in plan if m == "ppo"] == [0, 1, 2]
+    # a seed only the agent has still comes after the whole seeds before it
+    plan = se.plan_of(["maze2"], ["microdreamer", "ppo"], [0], [0, 3])
+    assert plan == [("microdreamer", "maze2", 0), ("ppo", "maze2", 0),
+                    ("microdreamer", "maze2", 3)]
