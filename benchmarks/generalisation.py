@@ -18,6 +18,11 @@ the walls), at ``--budget`` env steps. Then:
   90%, null if not reached) and ``unseen_after_finetune`` (its final success there).
   ``--scratch`` adds a run from random weights on that maze at the same budget.
 
+``--chips`` adds the lab's chip masks (``shared/data/chips``) to the family, the last
+``--holdout-chips`` of them unseen: ``unseen_chip_success`` is the zero-shot success on those
+(new channels of the lab's own style, the paper's test). The fine-tuning maze stays the
+first held-out maze.
+
 The paper's generalised model: 50% zero-shot on new channels, over 90% after 30 minutes.
 
 Beside them, on the same mazes and episodes: random actions and the geodesic planner
@@ -27,6 +32,7 @@ Beside them, on the same mazes and episodes: random actions and the geodesic pla
 Usage::
 
     python benchmarks/generalisation.py [--budget 20000] [--finetune-budget 8000] [--quick]
+        [--chips maze_1,4_squares,maze_2]
 """
 
 from __future__ import annotations
@@ -38,13 +44,14 @@ from pathlib import Path
 from microdreamer.cli import int_at_least
 
 try:
-    from common import parser, write_result
+    from common import LAB_DATA, parser, write_result
     from training import QUICK_RUN, plot_success, preset, run
 except ImportError:
-    from benchmarks.common import parser, write_result
+    from benchmarks.common import LAB_DATA, parser, write_result
     from benchmarks.training import QUICK_RUN, plot_success, preset, run
 
 KEYS = ["image", "agent_xy", "target_xy"]
+CHIPS = LAB_DATA / "chips"
 EVAL_SEED = 50_000  # the evaluation episodes' first seed, the same for every policy
 
 
@@ -72,6 +79,25 @@ def family(sizes: list[tuple[int, int]], holdout: int, per_size: int
         seen += specs[:cut]
         unseen += specs[cut:]
     return seen, unseen
+
+
+def chip_members(names: str, holdout: int) -> tuple[list[dict], list[dict]]:
+    """(seen, unseen) members for the lab's chip masks ``names`` (a comma list of file
+    stems in ``shared/data/chips``, or mask paths): the last ``holdout`` are held out. Each
+    chip keeps the env's own episode limit (400 steps: they are several mazes wide)."""
+    specs = []
+    for name in (n.strip() for n in names.split(",") if n.strip()):
+        path = Path(name) if name.endswith((".png", ".npy", ".npz")) else CHIPS / f"{name}.png"
+        if not path.is_file():
+            known = ", ".join(sorted(f.stem for f in CHIPS.glob("*.png")))
+            raise SystemExit(f"--chips: no chip mask {name!r} ({path}): give a mask path or "
+                             f"one of {known}")
+        specs.append({"layout": str(path), "max_steps": 400})
+    if specs and holdout >= len(specs):
+        raise SystemExit(f"--holdout-chips {holdout} leaves none of the {len(specs)} chips to "
+                         "train on: give more chips or a smaller --holdout-chips")
+    cut = len(specs) - holdout
+    return specs[:cut], specs[cut:]
 
 
 def label(spec: dict) -> str:
@@ -126,7 +152,13 @@ def main() -> None:
     p.add_argument("--holdout", type=int_at_least(1), default=1, help="unseen mazes per size")
     p.add_argument("--per-size", type=int_at_least(1), default=6,
                    help="distinct mazes per size at most")
-    p.add_argument("--max-steps", type=int_at_least(1), default=80, help="episode limit")
+    p.add_argument("--max-steps", type=int_at_least(1), default=80,
+                   help="episode limit of the mazes")
+    p.add_argument("--chips", default="",
+                   help="the lab's chips in the family too: a comma list of masks in "
+                        "shared/data/chips (e.g. maze_1,maze_2,4_squares) or mask paths")
+    p.add_argument("--holdout-chips", type=int_at_least(0), default=1,
+                   help="of --chips, the last this many are held out (unseen)")
     p.add_argument("--budget", type=int_at_least(1), default=20_000,
                    help="family training env steps")
     p.add_argument("--finetune-budget", type=int_at_least(1), default=8_000)
@@ -146,6 +178,8 @@ def main() -> None:
     if not unseen:
         raise SystemExit("no maze is held out: give sizes with more distinct mazes "
                          "(e.g. 3x3) or a smaller --holdout")
+    seen_chips, unseen_chips = chip_members(args.chips, args.holdout_chips)
+    seen, unseen = seen + seen_chips, unseen + unseen_chips
     shared = {"max_steps": args.max_steps}
     print(f"family: {len(seen)} seen {[label(s) for s in seen]}, {len(unseen)} unseen "
           f"{[label(s) for s in unseen]}", flush=True)
@@ -185,8 +219,11 @@ def main() -> None:
         runs["scratch"] = run("scratch", out_dir=work, **{**cfg, **tune, "prefill": 4000
                                                           if not args.quick else 200})
 
+    chips_r = {label(c): unseen_r[label(c)] for c in unseen_chips}
     headline = {"seen_success": round(mean_success(seen_r), 3),
                 "unseen_success": round(mean_success(unseen_r), 3),
+                **({"unseen_chip_success": round(mean_success(chips_r), 3)} if chips_r
+                   else {}),
                 "unseen_after_finetune": runs["finetune"]["final_success"],
                 "finetune_steps": runs["finetune"]["steps_to_90"],
                 "finetune_maze": label(target), "budget": cfg["total_steps"],

@@ -32,6 +32,18 @@ def test_family_holds_out_distinct_mazes_of_known_sizes():
     assert len(set(walls.values())) == len(walls)
 
 
+def test_the_lab_chips_join_the_family_with_the_last_held_out():
+    seen, unseen = generalisation.chip_members("maze_1, 4_squares,maze_2", holdout=1)
+    assert [generalisation.label(s) for s in seen] == ["maze_1", "4_squares"]
+    assert [generalisation.label(s) for s in unseen] == ["maze_2"]
+    assert all(s["max_steps"] == 400 and Path(s["layout"]).is_file() for s in seen + unseen)
+    assert generalisation.chip_members("", holdout=1) == ([], [])
+    with pytest.raises(SystemExit, match="no chip mask 'maze_9'.*one of 4_squares"):
+        generalisation.chip_members("maze_1,maze_9", holdout=1)
+    with pytest.raises(SystemExit, match="leaves none of the 1 chips to train on"):
+        generalisation.chip_members("maze_1", holdout=1)
+
+
 def test_bad_size_is_refused():
     with pytest.raises(SystemExit, match="not COLSxROWS"):
         generalisation.parse_size("3by2")
@@ -41,7 +53,8 @@ def test_quick_run_as_written(tmp_path):
     # README: python benchmarks/generalisation.py (here its --quick smoke form)
     out = tmp_path / "generalisation.json"
     run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "generalisation.py"),
-                          "--quick", "--sizes", "2x2,3x2", "--out", str(out)],
+                          "--quick", "--sizes", "2x2,3x2", "--chips", "maze_1,4_squares",
+                          "--out", str(out)],
                          capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert run.returncode == 0, run.stderr[-2000:]
     record = json.loads(out.read_text())
@@ -60,6 +73,9 @@ def test_quick_run_as_written(tmp_path):
     assert set(ref["planner"]["seen"]) == set(record["detail"]["seen"])
     assert head["planner_seen"] == ref["planner"]["seen_success"]
     assert {"random_seen", "random_unseen", "planner_unseen"} <= set(head)
+    # the lab's chips: one trained on, the last held out and scored on its own
+    assert "maze_1" in record["detail"]["seen"] and "4_squares" in record["detail"]["unseen"]
+    assert head["unseen_chip_success"] == record["detail"]["unseen"]["4_squares"]["success"]
 
 
 def test_reference_only_evaluates_the_baselines_without_training(tmp_path):
