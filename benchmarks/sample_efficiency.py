@@ -20,7 +20,9 @@ whose greedy success was >= 0.9; null unless every seed reached it within the bu
 microdreamer's; null when either never reached it). ``--agent-seeds`` gives the agent
 fewer seeds than the model-free learners where a CPU cannot afford three. Each run is its
 own process (``--jobs`` at a time, the cores split); the JSON and PNG are written after
-every finished run, so a suite stopped part-way keeps what finished.
+every finished run, so a suite stopped part-way keeps what finished. ``--add-to PREV.json``
+keeps a previous result's finished runs (same schedule) and runs only the rest, so the
+three seeds or the five envs can be filled in over several sittings.
 """
 
 from __future__ import annotations
@@ -320,7 +322,7 @@ def plot(rows: list[dict], envs: list[str], methods: list[str], path: Path) -> N
 
 def report(args: argparse.Namespace, rows: list[dict], failed: list[dict], plan: list[tuple],
            envs: list[str], methods: list[str], seeds: list[int], agent_seeds: list[int],
-           started: float) -> None:
+           provenance: dict, started: float) -> None:
     """Print the table; write the JSON and the PNG (after every finished run)."""
     head = headline(rows, envs, methods)
     print_table(rows, head)
@@ -332,7 +334,8 @@ def report(args: argparse.Namespace, rows: list[dict], failed: list[dict], plan:
               "methods": methods, "seeds": seeds, "agent_seeds": agent_seeds, "notes": NOTES,
               "pending": [list(p) for p in plan if p not in done
                           and p not in {(f["method"], f["env"], f["seed"]) for f in failed}],
-              "failed": failed, "runs": rows}
+              "failed": failed, "runs": rows,
+              **({"added_to": provenance} if provenance else {})}
     path = write_result(NAME, args, head, detail, started)
     plot(rows, envs, methods, path.with_suffix(".png"))
 
@@ -366,6 +369,42 @@ def seeds_of(p: argparse.ArgumentParser, text: str | None, quick: bool,
     if not seeds:
         p.error(f"{flag}: give at least one seed, e.g. 0,1,2")
     return list(dict.fromkeys(seeds))
+
+
+SCHEDULE_KEYS = ("budget", "eval_every", "eval_episodes")
+
+
+def previous_runs(p: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[list[dict], dict]:
+    """The finished runs of ``--add-to``'s result (kept, not rerun) and what it recorded of
+    its own provenance; an argparse error if it is not a result this run can add to (another
+    benchmark, --quick or not, another schedule for an env)."""
+    path = args.add_to
+    try:
+        record = json.loads(Path(path).read_text())
+        rows = record["detail"]["runs"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        p.error(f"--add-to {path}: not a readable {NAME} result ({type(err).__name__}: "
+                f"{err}); give a JSON this benchmark wrote")
+    if record.get("benchmark") != NAME or bool(record.get("quick")) != args.quick:
+        p.error(f"--add-to {path}: a {record.get('benchmark')!r} result"
+                f"{' (--quick)' if record.get('quick') else ''}; give a {NAME} result of the "
+                f"same kind{' (--quick)' if args.quick else ''}")
+    for r in rows:
+        if r.get("env") not in ENVS or r.get("method") not in METHODS:
+            p.error(f"--add-to {path}: a run of {r.get('method')!r} on {r.get('env')!r}, "
+                    "which this benchmark does not know")
+        want = schedule(args, r["env"])
+        keys = ("eval_episodes",) if r["method"] in UNTRAINED else SCHEDULE_KEYS
+        if any(r.get(k) != want[k] for k in keys):
+            p.error(f"--add-to {path}: its {r['method']} run on {r['env']} used "
+                    + ", ".join(f"{k} {r.get(k)}" for k in keys) + "; this run uses "
+                    + ", ".join(f"{k} {want[k]}" for k in keys)
+                    + ": give the same --budget, --eval-every and --eval-episodes")
+    provenance = {"commands": [*record["detail"].get("added_to", {}).get("commands", []),
+                               record.get("command")],
+                  "machines": [*record["detail"].get("added_to", {}).get("machines", []),
+                               record.get("machine")]}
+    return rows, provenance
 
 
 def plan_of(envs: list[str], methods: list[str], seeds: list[int],
@@ -405,6 +444,10 @@ def main() -> int:
                         f"{QUICK_RUN['eval_episodes']})")
     p.add_argument("--jobs", type=int_at_least(1), default=1,
                    help="runs at once (the cores are split)")
+    p.add_argument("--add-to", type=Path, default=None,
+                   help="a previous result of this benchmark: its finished runs are kept "
+                        "and not rerun (more seeds or envs over several sittings); the "
+                        "schedule must be the same")
     p.add_argument("--runs", type=Path, default=None,
                    help="keep the agent's run folders here (default: deleted after each run)")
     p.add_argument("--one", nargs=3, default=None, help=argparse.SUPPRESS)  # the worker's run
@@ -425,7 +468,18 @@ def main() -> int:
     if wanted and importlib.util.find_spec("stable_baselines3") is None:
         p.error(f"methods {wanted} need Stable-Baselines3, which is not installed: "
                 "pip install 'microdreamer[baselines]' (or leave them out of --methods)")
-    plan = plan_of(envs, methods, seeds, agent_seeds)
+    asked = set(plan_of(envs, methods, seeds, agent_seeds))
+    kept, provenance = previous_runs(p, args) if args.add_to else ([], {})
+    done = {(r["method"], r["env"], r["seed"]) for r in kept}
+    if kept:  # the result covers both: the previous runs' envs, methods and seeds too
+        envs = list(dict.fromkeys([*(r["env"] for r in kept), *envs]))
+        methods = [m for m in METHODS if m in methods or any(r["method"] == m for r in kept)]
+        seeds = sorted({*seeds, *(r["seed"] for r in kept if r["method"] in MODEL_FREE)})
+        agent_seeds = sorted({*agent_seeds, *(r["seed"] for r in kept
+                                              if r["method"] == "microdreamer")})
+    plan = [job for job in plan_of(envs, methods, seeds, agent_seeds)
+            if job in asked or job in done]
+    todo = [job for job in plan if job not in done]
 
     def one(job: tuple) -> dict:
         method, env, seed = job
@@ -439,10 +493,10 @@ def main() -> int:
                                            else str(seed), "--jobs", str(args.jobs), *extra],
                                 f"{method} on {env} (seed {seed})", timeout=24 * 3600)
 
-    rows: list[dict] = []
+    rows: list[dict] = list(kept)
     failed: list[dict] = []
     with ThreadPoolExecutor(args.jobs) as pool:
-        futures = {pool.submit(one, job): job for job in plan}
+        futures = {pool.submit(one, job): job for job in todo}
         for future in as_completed(futures):
             method, env, seed = futures[future]
             try:
@@ -452,7 +506,8 @@ def main() -> int:
                                "error": f"{type(err).__name__}: {str(err)[-2000:]}"})
                 print(f"[{NAME}] {method} on {env} (seed {seed}) failed: {err}", flush=True)
             rows.sort(key=lambda r: plan.index((r["method"], r["env"], r["seed"])))
-            report(args, rows, failed, plan, envs, methods, seeds, agent_seeds, started)
+            report(args, rows, failed, plan, envs, methods, seeds, agent_seeds, provenance,
+                   started)
     return 1 if failed else 0
 
 

@@ -128,3 +128,32 @@ def test_the_agent_can_train_on_fewer_seeds_than_the_model_free_learners():
     plan = se.plan_of(["maze2"], ["microdreamer", "ppo"], [0], [0, 3])
     assert plan == [("microdreamer", "maze2", 0), ("ppo", "maze2", 0),
                     ("microdreamer", "maze2", 3)]
+
+
+def _run(*argv):
+    return subprocess.run([sys.executable, SCRIPT, "--quick", "--envs", "maze2", *argv],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+
+
+def test_add_to_keeps_the_finished_runs_and_runs_only_the_rest(tmp_path):
+    first, second = tmp_path / "first.json", tmp_path / "second.json"
+    assert _run("--methods", "random", "--out", str(first)).returncode == 0
+    before = json.loads(first.read_text())
+    run = _run("--methods", "random,planner", "--add-to", str(first), "--out", str(second))
+    assert run.returncode == 0, run.stderr[-2000:]
+    after = json.loads(second.read_text())
+    rows = {r["method"]: r for r in after["detail"]["runs"]}
+    assert rows["random"] == before["detail"]["runs"][0]  # kept as it was, not rerun
+    assert rows["planner"]["history"] and after["headline"]["runs_finished"] == "2/2"
+    assert after["detail"]["added_to"]["commands"] == [before["command"]]
+    assert after["detail"]["added_to"]["machines"] == [before["machine"]]
+    # another schedule, or not this benchmark's result: refused before anything runs
+    before["detail"]["runs"][0]["eval_episodes"] = 7
+    first.write_text(json.dumps(before))
+    run = _run("--methods", "planner", "--add-to", str(first), "--out", str(second))
+    assert run.returncode == 2 and "its random run on maze2 used eval_episodes 7" in run.stderr
+    first.write_text(json.dumps({"benchmark": "recipe", "detail": {"runs": []}}))
+    run = _run("--add-to", str(first), "--out", str(second))
+    assert run.returncode == 2 and "a 'recipe' result" in run.stderr
+    run = _run("--add-to", str(tmp_path / "missing.json"), "--out", str(second))
+    assert run.returncode == 2 and "not a readable sample_efficiency result" in run.stderr
