@@ -20,9 +20,10 @@ whose greedy success was >= 0.9; null unless every seed reached it within the bu
 microdreamer's; null when either never reached it). ``--agent-seeds`` gives the agent
 fewer seeds than the model-free learners where a CPU cannot afford three. Each run is its
 own process (``--jobs`` at a time, the cores split); the JSON and PNG are written after
-every finished run, so a suite stopped part-way keeps what finished. ``--add-to PREV.json``
-keeps a previous result's finished runs (same schedule) and runs only the rest, so the
-three seeds or the five envs can be filled in over several sittings.
+every finished run, so a suite stopped part-way keeps what finished. ``--add-to PREV.json
+[MORE.json ...]`` keeps previous results' finished runs (same schedule) and runs only the
+rest, so the three seeds or the five envs can be filled in over several sittings, or on
+several machines and merged.
 """
 
 from __future__ import annotations
@@ -375,36 +376,39 @@ SCHEDULE_KEYS = ("budget", "eval_every", "eval_episodes")
 
 
 def previous_runs(p: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[list[dict], dict]:
-    """The finished runs of ``--add-to``'s result (kept, not rerun) and what it recorded of
-    its own provenance; an argparse error if it is not a result this run can add to (another
-    benchmark, --quick or not, another schedule for an env)."""
-    path = args.add_to
-    try:
-        record = json.loads(Path(path).read_text())
-        rows = record["detail"]["runs"]
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        p.error(f"--add-to {path}: not a readable {NAME} result ({type(err).__name__}: "
-                f"{err}); give a JSON this benchmark wrote")
-    if record.get("benchmark") != NAME or bool(record.get("quick")) != args.quick:
-        p.error(f"--add-to {path}: a {record.get('benchmark')!r} result"
-                f"{' (--quick)' if record.get('quick') else ''}; give a {NAME} result of the "
-                f"same kind{' (--quick)' if args.quick else ''}")
-    for r in rows:
-        if r.get("env") not in ENVS or r.get("method") not in METHODS:
-            p.error(f"--add-to {path}: a run of {r.get('method')!r} on {r.get('env')!r}, "
-                    "which this benchmark does not know")
-        want = schedule(args, r["env"])
-        keys = ("eval_episodes",) if r["method"] in UNTRAINED else SCHEDULE_KEYS
-        if any(r.get(k) != want[k] for k in keys):
-            p.error(f"--add-to {path}: its {r['method']} run on {r['env']} used "
-                    + ", ".join(f"{k} {r.get(k)}" for k in keys) + "; this run uses "
-                    + ", ".join(f"{k} {want[k]}" for k in keys)
-                    + ": give the same --budget, --eval-every and --eval-episodes")
-    provenance = {"commands": [*record["detail"].get("added_to", {}).get("commands", []),
-                               record.get("command")],
-                  "machines": [*record["detail"].get("added_to", {}).get("machines", []),
-                               record.get("machine")]}
-    return rows, provenance
+    """The finished runs of ``--add-to``'s results (kept, not rerun; a run two of them hold is
+    taken from the first) and what they recorded of their provenance; an argparse error if
+    one is not a result this run can add to (another benchmark, --quick or not, another
+    schedule for an env)."""
+    rows: dict[tuple, dict] = {}
+    provenance: dict[str, list] = {"commands": [], "machines": []}
+    for path in args.add_to:
+        try:
+            record = json.loads(Path(path).read_text())
+            runs = record["detail"]["runs"]
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            p.error(f"--add-to {path}: not a readable {NAME} result ({type(err).__name__}: "
+                    f"{err}); give a JSON this benchmark wrote")
+        if record.get("benchmark") != NAME or bool(record.get("quick")) != args.quick:
+            p.error(f"--add-to {path}: a {record.get('benchmark')!r} result"
+                    f"{' (--quick)' if record.get('quick') else ''}; give a {NAME} result of "
+                    f"the same kind{' (--quick)' if args.quick else ''}")
+        for r in runs:
+            if r.get("env") not in ENVS or r.get("method") not in METHODS:
+                p.error(f"--add-to {path}: a run of {r.get('method')!r} on {r.get('env')!r}, "
+                        "which this benchmark does not know")
+            want = schedule(args, r["env"])
+            keys = ("eval_episodes",) if r["method"] in UNTRAINED else SCHEDULE_KEYS
+            if any(r.get(k) != want[k] for k in keys):
+                p.error(f"--add-to {path}: its {r['method']} run on {r['env']} used "
+                        + ", ".join(f"{k} {r.get(k)}" for k in keys) + "; this run uses "
+                        + ", ".join(f"{k} {want[k]}" for k in keys)
+                        + ": give the same --budget, --eval-every and --eval-episodes")
+            rows.setdefault((r["method"], r["env"], r["seed"]), r)
+        earlier = record["detail"].get("added_to", {})
+        provenance["commands"] += [*earlier.get("commands", []), record.get("command")]
+        provenance["machines"] += [*earlier.get("machines", []), record.get("machine")]
+    return list(rows.values()), provenance
 
 
 def plan_of(envs: list[str], methods: list[str], seeds: list[int],
@@ -444,10 +448,10 @@ def main() -> int:
                         f"{QUICK_RUN['eval_episodes']})")
     p.add_argument("--jobs", type=int_at_least(1), default=1,
                    help="runs at once (the cores are split)")
-    p.add_argument("--add-to", type=Path, default=None,
-                   help="a previous result of this benchmark: its finished runs are kept "
-                        "and not rerun (more seeds or envs over several sittings); the "
-                        "schedule must be the same")
+    p.add_argument("--add-to", type=Path, nargs="+", default=None,
+                   help="previous results of this benchmark: their finished runs are kept "
+                        "and not rerun (more seeds or envs over several sittings, or "
+                        "machines); the schedule must be the same")
     p.add_argument("--runs", type=Path, default=None,
                    help="keep the agent's run folders here (default: deleted after each run)")
     p.add_argument("--one", nargs=3, default=None, help=argparse.SUPPRESS)  # the worker's run
@@ -493,7 +497,7 @@ def main() -> int:
                                            else str(seed), "--jobs", str(args.jobs), *extra],
                                 f"{method} on {env} (seed {seed})", timeout=24 * 3600)
 
-    rows: list[dict] = list(kept)
+    rows: list[dict] = sorted(kept, key=lambda r: plan.index((r["method"], r["env"], r["seed"])))
     failed: list[dict] = []
     with ThreadPoolExecutor(args.jobs) as pool:
         futures = {pool.submit(one, job): job for job in todo}
@@ -508,6 +512,9 @@ def main() -> int:
             rows.sort(key=lambda r: plan.index((r["method"], r["env"], r["seed"])))
             report(args, rows, failed, plan, envs, methods, seeds, agent_seeds, provenance,
                    started)
+    if not todo:  # every run asked for was kept: the merged result is still written
+        report(args, rows, failed, plan, envs, methods, seeds, agent_seeds, provenance,
+               started)
     return 1 if failed else 0
 
 

@@ -147,6 +147,16 @@ def test_add_to_keeps_the_finished_runs_and_runs_only_the_rest(tmp_path):
     assert rows["planner"]["history"] and after["headline"]["runs_finished"] == "2/2"
     assert after["detail"]["added_to"]["commands"] == [before["command"]]
     assert after["detail"]["added_to"]["machines"] == [before["machine"]]
+    # two results merged: each kept run from the result that holds it, nothing rerun
+    planner, merged = tmp_path / "planner.json", tmp_path / "merged.json"
+    assert _run("--methods", "planner", "--out", str(planner)).returncode == 0
+    run = _run("--methods", "random,planner", "--add-to", str(first), str(planner),
+               "--out", str(merged))
+    assert run.returncode == 0, run.stderr[-2000:]
+    both = json.loads(merged.read_text())
+    assert both["detail"]["runs"] == [before["detail"]["runs"][0],
+                                      json.loads(planner.read_text())["detail"]["runs"][0]][::-1]
+    assert len(both["detail"]["added_to"]["commands"]) == 2
     # another schedule, or not this benchmark's result: refused before anything runs
     before["detail"]["runs"][0]["eval_episodes"] = 7
     first.write_text(json.dumps(before))
