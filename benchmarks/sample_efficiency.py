@@ -434,8 +434,9 @@ def main() -> int:
                    help=f"comma-separated methods (default: all): {', '.join(METHODS)}")
     p.add_argument("--seeds", default=None, help="training seeds (default 0,1,2; --quick 0,1)")
     p.add_argument("--agent-seeds", default=None,
-                   help="microdreamer's training seeds (default: --seeds): one agent run "
-                        "costs some 30 SB3 runs on a CPU, so a short suite may give it fewer")
+                   help="microdreamer's training seeds (default: --seeds): an agent run "
+                        "took ~25 min on one CPU thread, PPO and DQN 1-2 min, SAC ~6, so a "
+                        "short suite may give the agent fewer")
     p.add_argument("--budget", type=int_at_least(1), default=None,
                    help="env steps per run (default: per env, "
                         + ", ".join(f"{k} {v['budget']}" for k, v in ENVS.items())
