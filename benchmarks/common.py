@@ -23,7 +23,8 @@ RESULTS = Path(__file__).resolve().parent / "results"
 # log CSV is one session, and the vascular chip those logs were tracked on.
 LAB_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 LAB_SESSIONS = (LAB_DATA / "bench-logs", LAB_DATA / "bench-logs-validation")
-LAB_CHIP = LAB_DATA / "chips" / "default_segmentation_vascular_large.png"
+LAB_CHIPS = LAB_DATA / "chips"
+LAB_CHIP = LAB_CHIPS / "default_segmentation_vascular_large.png"
 # sheeprl (the reference DreamerV3) lives in a venv of its own: its pins (lightning, hydra)
 # stay out of ours; agent_speed.py and standard_tasks.py install it there on first use.
 SHEEPRL_VENV = Path("/tmp/sheeprl-venv")

@@ -44,14 +44,13 @@ from pathlib import Path
 from microdreamer.cli import int_at_least
 
 try:
-    from common import LAB_DATA, parser, write_result
+    from common import LAB_CHIPS, parser, write_result
     from training import QUICK_RUN, plot_success, preset, run
 except ImportError:
-    from benchmarks.common import LAB_DATA, parser, write_result
+    from benchmarks.common import LAB_CHIPS, parser, write_result
     from benchmarks.training import QUICK_RUN, plot_success, preset, run
 
 KEYS = ["image", "agent_xy", "target_xy"]
-CHIPS = LAB_DATA / "chips"
 EVAL_SEED = 50_000  # the evaluation episodes' first seed, the same for every policy
 
 
@@ -87,9 +86,10 @@ def chip_members(names: str, holdout: int) -> tuple[list[dict], list[dict]]:
     chip keeps the env's own episode limit (400 steps: they are several mazes wide)."""
     specs = []
     for name in (n.strip() for n in names.split(",") if n.strip()):
-        path = Path(name) if name.endswith((".png", ".npy", ".npz")) else CHIPS / f"{name}.png"
+        is_path = name.endswith((".png", ".npy", ".npz"))
+        path = Path(name) if is_path else LAB_CHIPS / f"{name}.png"
         if not path.is_file():
-            known = ", ".join(sorted(f.stem for f in CHIPS.glob("*.png")))
+            known = ", ".join(sorted(f.stem for f in LAB_CHIPS.glob("*.png")))
             raise SystemExit(f"--chips: no chip mask {name!r} ({path}): give a mask path or "
                              f"one of {known}")
         specs.append({"layout": str(path), "max_steps": 400})
@@ -219,7 +219,7 @@ def main() -> None:
         runs["scratch"] = run("scratch", out_dir=work, **{**cfg, **tune, "prefill": 4000
                                                           if not args.quick else 200})
 
-    chips_r = {label(c): unseen_r[label(c)] for c in unseen_chips}
+    chips_r = {name: unseen_r[name] for name in map(label, unseen_chips)}
     headline = {"seen_success": round(mean_success(seen_r), 3),
                 "unseen_success": round(mean_success(unseen_r), 3),
                 **({"unseen_chip_success": round(mean_success(chips_r), 3)} if chips_r

@@ -33,14 +33,13 @@ from typing import Any
 from microdreamer.cli import int_at_least
 
 try:
-    from common import LAB_DATA, in_fresh_process, parser, write_result
+    from common import LAB_CHIPS, in_fresh_process, parser, write_result
     from training import QUICK_RUN, plot_success, preset, run
 except ImportError:
-    from benchmarks.common import LAB_DATA, in_fresh_process, parser, write_result
+    from benchmarks.common import LAB_CHIPS, in_fresh_process, parser, write_result
     from benchmarks.training import QUICK_RUN, plot_success, preset, run
 
 MAZE2 = {"layout_kwargs": {"cells": 2}, "max_steps": 60}
-CHIPS = LAB_DATA / "chips"
 #: name -> env, env settings, observation the agent sees ("vectors": the positions the
 #: default run uses; "image": the lab's 64x64 view only), budget in env steps, and the goal
 #: (default: greedy success >= 0.9)
@@ -60,7 +59,7 @@ TASKS: dict[str, dict[str, Any]] = {
     "racetrack": dict(env="Racetrack-v0", env_kwargs={}, budget=32000),
     "aneurysm": dict(env="Aneurysm-v0", env_kwargs={}, budget=32000),
     "flow": dict(env="FlowChannel-v0", env_kwargs={}, budget=32000),
-    **{f"chip-{name}": dict(env="FromMask-v0", env_kwargs={"path": str(CHIPS / f"{file}.png")},
+    **{f"chip-{name}": dict(env="FromMask-v0", env_kwargs={"path": str(LAB_CHIPS / f"{file}.png")},
                             budget=32000)
        for name, file in (("maze_1", "maze_1"), ("maze_2", "maze_2"),
                           ("4_squares", "4_squares"),

@@ -498,8 +498,15 @@ def main() -> int:
                                            else str(seed), "--jobs", str(args.jobs), *extra],
                                 f"{method} on {env} (seed {seed})", timeout=24 * 3600)
 
-    rows: list[dict] = sorted(kept, key=lambda r: plan.index((r["method"], r["env"], r["seed"])))
+    def in_plan(r: dict) -> int:  # a row's place in the plan, the order of the table
+        return plan.index((r["method"], r["env"], r["seed"]))
+
+    rows: list[dict] = sorted(kept, key=in_plan)
     failed: list[dict] = []
+
+    def write() -> None:
+        report(args, rows, failed, plan, envs, methods, seeds, agent_seeds, provenance, started)
+
     with ThreadPoolExecutor(args.jobs) as pool:
         futures = {pool.submit(one, job): job for job in todo}
         for future in as_completed(futures):
@@ -510,12 +517,10 @@ def main() -> int:
                 failed.append({"method": method, "env": env, "seed": seed,
                                "error": f"{type(err).__name__}: {str(err)[-2000:]}"})
                 print(f"[{NAME}] {method} on {env} (seed {seed}) failed: {err}", flush=True)
-            rows.sort(key=lambda r: plan.index((r["method"], r["env"], r["seed"])))
-            report(args, rows, failed, plan, envs, methods, seeds, agent_seeds, provenance,
-                   started)
+            rows.sort(key=in_plan)
+            write()
     if not todo:  # every run asked for was kept: the merged result is still written
-        report(args, rows, failed, plan, envs, methods, seeds, agent_seeds, provenance,
-               started)
+        write()
     return 1 if failed else 0
 
 
