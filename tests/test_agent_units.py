@@ -316,6 +316,24 @@ def test_separate_actor_critic_rate_moves_only_the_policy_slower():
     assert any(not torch.equal(a, p) for a, p in zip(wm, agent.wm.parameters(), strict=True))
 
 
+def test_a_policy_rate_holds_the_actor_alone_and_keeps_the_critic_with_the_models():
+    obs_space, act_space = _spaces(True)
+    batch = _batch(obs_space, act_space)
+    agent = Agent(obs_space, act_space, AgentConfig.from_preset(
+        "tiny", **{**SMALL, "lr": 1e-3, "policy_lr": 0.0, "warmup": 0}))
+    groups = agent.opts["all"].param_groups
+    assert [g["lr"] for g in groups] == [1e-3, 0.0]
+    assert len(groups[1]["params"]) == len(list(agent.actor.parameters()))
+    with torch.no_grad():  # a non-zero critic output, so its first update moves it
+        agent.critic.net.out.weight.normal_(0.0, 0.1)
+    actor = [p.detach().clone() for p in agent.actor.parameters()]
+    critic = [p.detach().clone() for p in agent.critic.parameters()]
+    agent.train(batch)
+    assert all(torch.equal(a, p) for a, p in zip(actor, agent.actor.parameters(), strict=True))
+    assert any(not torch.equal(c, p)
+               for c, p in zip(critic, agent.critic.parameters(), strict=True))
+
+
 def test_agent_nonfinite_loss_is_named():
     obs_space, act_space = _spaces(True)
     agent = Agent(obs_space, act_space, AgentConfig.from_preset("tiny", **SMALL))
@@ -356,6 +374,37 @@ def test_imagination_trains_the_actor_from_one_evaluation_per_state():
     losses["policy"].backward()
     assert all(p.grad is not None for p in agent.actor.parameters())
     assert all(p.grad is None for p in agent.wm.parameters())
+
+
+@pytest.mark.parametrize("slow_target", [False, True])
+def test_imagined_returns_bootstrap_from_the_critic_unless_slow_target(monkeypatch,
+                                                                       slow_target):
+    # the critic predicts ~5 everywhere, its slow copy 0: the returns' bootstrap and the
+    # actor's baseline are the critic's (the reference's slowtar=False) or, with
+    # slow_target, the slow copy's
+    import microdreamer.agent.agent as agent_module
+
+    obs_space, act_space = _spaces(True)
+    agent = Agent(obs_space, act_space, AgentConfig.from_preset(
+        "tiny", **SMALL, slow_target=slow_target))
+    bins = agent.critic.bins
+    near_5 = int(torch.argmin((bins - symlog(torch.tensor(5.0))).abs()))
+    with torch.no_grad():
+        agent.critic.net.out.bias[near_5] = 50
+    seen = []
+    real = agent_module.lambda_return
+
+    def spy(rew, live, value, lam, *rest):
+        seen.append(value.detach().clone())
+        return real(rew, live, value, lam, *rest)
+
+    monkeypatch.setattr(agent_module, "lambda_return", spy)
+    deter = torch.randn(4, agent.cfg.deter)
+    stoch = agent.wm.rssm.sample(agent.wm.rssm.prior_logp(deter)).detach()
+    agent._imagine(deter, stoch, torch.zeros(4, dtype=torch.bool))
+    want = 0.0 if slow_target else float(symexp(bins[near_5]))  # the bin nearest 5
+    assert abs(want - (0.0 if slow_target else 5.0)) < 0.5
+    torch.testing.assert_close(seen[0], torch.full_like(seen[0], want), atol=1e-3, rtol=1e-3)
 
 
 def test_replay_value_from_the_imagined_start_equals_critics_on_the_replay():

@@ -103,14 +103,20 @@ class Agent:
     def _make_optimizers(self) -> None:
         cfg = self.cfg
         if cfg.optimizer == "laprop":
-            # One optimiser; with ac_lr set, the actor and critic form a second group so
-            # the policy can move slower than the world model learns.
-            ac = list(self.actor.parameters()) + list(self.critic.parameters())
-            groups = [{"params": list(self.wm.parameters())}]
-            if cfg.ac_lr is None:
-                groups[0]["params"] += ac
-            else:
-                groups.append({"params": ac, "lr": cfg.ac_lr})
+            # One optimiser; ac_lr (actor and critic) and policy_lr (the actor alone) put
+            # those in groups of their own so the policy can move slower than the models.
+            critic_lr = cfg.ac_lr if cfg.ac_lr is not None else cfg.lr
+            actor_lr = cfg.policy_lr if cfg.policy_lr is not None else critic_lr
+            groups: list[dict] = []
+            # in this order, so that the groups (and checkpoints) stay as they were
+            for params, lr in ((self.wm.parameters(), cfg.lr),
+                               (self.actor.parameters(), actor_lr),
+                               (self.critic.parameters(), critic_lr)):
+                same = next((g for g in groups if g["lr"] == lr), None)
+                if same is None:
+                    groups.append({"params": list(params), "lr": lr})
+                else:
+                    same["params"] += list(params)
             self.opts = {"all": LaProp(groups, cfg.lr, (cfg.beta1, cfg.beta2), cfg.eps,
                                        cfg.agc, warmup=cfg.warmup)}
         else:  # v1: Adam with per-module learning rates and global-norm clipping
@@ -277,8 +283,8 @@ class Agent:
             dist = actor.dist(feat[:, :-1], hot_t)
         logp, ent = actor.logp_entropy(dist, act.detach())
 
-        grad_ctx = frozen(wm) if backprop else torch.no_grad()
-        with grad_ctx:
+        grad_ctx = (lambda: frozen(wm)) if backprop else torch.no_grad
+        with grad_ctx():
             # reward and continuation of the imagined steps only: the start state's are
             # the replay's (its reward is not used, its continuation is the batch's)
             nxt = feat[:, 1:]
@@ -288,22 +294,32 @@ class Agent:
             live = con * cfg.gamma  # discount folded into the continue probability
             slow = critic.mean(torch.func.functional_call(
                 critic, self.slow_critic, (feat.detach(),), {"onehot": hot}))
-            ret = lambda_return(rew, live, slow, cfg.return_lambda)
+        # the critic on every imagined step: its loss on all but the last, and (without
+        # slow_target) the bootstrap and baseline of the returns, detached
+        logits = critic(feat.detach(), hot)
+        with grad_ctx():
+            target = slow if cfg.slow_target else critic.mean(logits.detach())
+            ret = lambda_return(rew, live, target, cfg.return_lambda)
             weight = (torch.cumprod(live, 1) / cfg.gamma).detach()
         self.retnorm.update(ret)
         _, scale = self.retnorm.stats()
-        adv = (ret - slow[:, :-1]) / scale
+        adv = (ret - target[:, :-1]) / scale
         w = weight[:, :-1]
         if backprop:
             policy = -(w * (adv + cfg.entropy * ent)).mean()
         else:
             policy = -(w * (logp * adv.detach() + cfg.entropy * ent)).mean()
-        logits = critic(feat.detach()[:, :-1], hot_t)
+        logits = logits[:, :-1]
         ret_sg, slow_sg = ret.detach(), slow[:, :-1].detach()
         value = (w * twohot_loss(logits, ret_sg, critic.bins, slow_sg, cfg.slow_reg)).mean()
         metrics = {"imag_ret": ret_sg.mean(), "ret_scale": scale, "adv": adv.detach().mean(),
                    "actor_ent": ent.detach().mean(), "imag_rew": rew[:, 1:].detach().mean(),
                    "value": slow.mean()}
+        if self.discrete:
+            # the entropy of the policy averaged over the imagined states: near actor_ent,
+            # the policy picks the same action everywhere (a collapse, not a plan)
+            marginal = dist[0].detach().exp().flatten(0, -2).mean(0)
+            metrics["actor_marginal_ent"] = -(marginal * marginal.clamp_min(1e-12).log()).sum()
         start = {"ret": ret_sg[:, 0], "logits": logits[:, 0], "slow": slow_sg[:, 0]}
         return {"policy": policy, "value": value}, metrics, start
 

@@ -103,6 +103,9 @@ class AgentConfig:
     actor_maxstd: float = 1.0
     slow_critic_rate: float = 0.02
     slow_reg: float = 1.0
+    # the imagined returns' bootstrap and the actor's baseline: the critic (the reference's
+    # imag_loss slowtar=False) or its slow EMA copy (True)
+    slow_target: bool = True
     retnorm_decay: float = 0.99
     retnorm_limit: float = 1.0
     retnorm_perc: tuple[float, float] = (5.0, 95.0)
@@ -113,6 +116,7 @@ class AgentConfig:
     optimizer: str = "laprop"  # "laprop" (one optimiser) or "adam" (v1: per-module)
     lr: float = 4e-5
     ac_lr: float | None = None  # LaProp: actor and critic rate when it differs from lr
+    policy_lr: float | None = None  # LaProp: the actor's rate when it differs from ac_lr
     eps: float = 1e-20
     beta1: float = 0.9
     beta2: float = 0.999
