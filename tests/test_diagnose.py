@@ -52,6 +52,21 @@ def test_untrained_model_predicts_zero_reward_and_no_return_ranking():
     assert any("actor's most probable action" in line for line in summary_lines(report))
 
 
+def test_a_policy_on_one_action_is_reported_as_collapsed():
+    env, agent = _setup()
+    report = diagnose(agent, env, episodes=2, states=0)
+    acts = report["actions"]  # near uniform at the start: no action dominates
+    assert acts["steps"] == sum(acts["counts"]) == report["episodes"]["mean_length"] * 2
+    assert len(acts["counts"]) == env.action_space.n and acts["top_share"] < 0.5
+    assert not any("collapsed" in line for line in summary_lines(report))
+    with torch.no_grad():  # the actor's output now says action 3, whatever the state
+        agent.actor.net.out.bias[3] = 50.0
+    report = diagnose(agent, env, episodes=2, states=0)
+    assert report["actions"]["top"] == 3 and report["actions"]["top_share"] >= 0.9
+    assert any("3 most often" in line and "collapsed" in line
+               for line in summary_lines(report))
+
+
 def test_actor_report_ranks_the_most_probable_action():
     per_state = [
         # picks action 1: the model's best and the real best, no regret

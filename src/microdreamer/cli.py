@@ -568,8 +568,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("diagnose", help="check a run's world model against its env",
-                       description="Decoder error, reward predictions per reward class and "
-                       "imagined vs real returns per action (microdreamer/diagnose.py).")
+                       description="Decoder error, reward predictions per reward class, "
+                       "imagined vs real returns per action and the actions the policy "
+                       "takes (microdreamer/diagnose.py).")
     p.add_argument("run")
     p.add_argument("--episodes", type=_positive_int, default=3)
     p.add_argument("--states", type=int_at_least(0), default=8)

@@ -27,6 +27,11 @@ Three checks on fresh episodes of the agent's own (sampled) policy:
   the real best, and its mean ``regret`` (the real best return less that of its action).
   A good model (high correlation) with a large regret is an actor that does not use it.
 
+* ``actions``: how often the sampled policy took each discrete action over the episodes.
+  One action in nearly every step, whatever the state (``top_share`` >= 0.9), is a policy
+  collapsed onto that action, not a plan: how the recipe's unsolved tasks looked for
+  thousands of env steps after the random prefill (README, "Learning").
+
 This is how the maze's learning problem was found (``README`` and the issue notes): at a
 reconstruction scale of 1 the vector model kept ~6 px of position and imagined returns
 correlated with real ones at ~0.1.
@@ -203,6 +208,24 @@ def _actor_report(per_state: list[dict[str, Any]]) -> dict[str, Any] | None:
             "regret": float(np.mean([max(s["real"]) - s["real"][p] for p, s in picks]))}
 
 
+#: the share of steps on one action above which the summary calls the policy collapsed
+COLLAPSED_SHARE = 0.9
+
+
+def _action_report(agent: Agent, batches: list[dict[str, np.ndarray]]
+                   ) -> dict[str, Any] | None:
+    """Counts of the discrete actions the sampled policy took (None: continuous)."""
+    space = agent.act_space
+    if not isinstance(space, gym.spaces.Discrete):
+        return None
+    # each batch's first action is the padding before the first step
+    taken = np.concatenate([b["action"][0, 1:] for b in batches]).astype(np.int64)
+    counts = np.bincount(taken - int(space.start), minlength=int(space.n))
+    top = int(np.argmax(counts))
+    return {"steps": int(counts.sum()), "counts": counts.tolist(),
+            "top": top + int(space.start), "top_share": float(counts[top] / counts.sum())}
+
+
 def _corr(a: list[float], b: list[float]) -> float | None:
     # a spread below 1e-6 reward units is float rounding (an untrained, zero-initialised
     # reward head predicts ~1e-7), not a ranking of the actions
@@ -238,6 +261,7 @@ def diagnose(agent: Agent, env: gym.Env, episodes: int = 3, states: int = 8,
                                                         for b in batches])),
                           "mean_return": float(np.mean([b["reward"][0, 1:].sum()
                                                         for b in batches]))}
+    report["actions"] = _action_report(agent, batches)
     per_state = []
     for i, (sim, obs, prev_state, first) in enumerate(kept[t] for t in sorted(kept)):
         # the agent's posterior at this observation (what it acts from)
@@ -276,6 +300,12 @@ def summary_lines(report: dict[str, Any]) -> list[str]:
     lines = [f"episodes: {report['episodes']['count']}, mean length "
              f"{report['episodes']['mean_length']:.0f}, mean return "
              f"{report['episodes']['mean_return']:.2f}"]
+    acts = report.get("actions")
+    if acts:
+        collapsed = (": the same action whatever the state, a collapsed policy"
+                     if acts["top_share"] >= COLLAPSED_SHARE else "")
+        lines.append(f"actions taken: {acts['top']} most often, in {acts['top_share']:.0%} "
+                     f"of {acts['steps']} steps{collapsed}")
     for key, err in report["reconstruction"].items():
         lines.append(f"decoder {key}: {err:.4g}")
     for name, r in report["reward"].items():
