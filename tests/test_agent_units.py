@@ -302,36 +302,26 @@ def test_agent_v1_and_backprop_variants():
         "tiny", **SMALL, v1=True)).opts) == ["wm", "actor", "critic"]
 
 
-def test_separate_actor_critic_rate_moves_only_the_policy_slower():
+@pytest.mark.parametrize("rate, held, moved", [
+    ("ac_lr", ("actor", "critic"), ("wm",)),         # the actor and critic together
+    ("policy_lr", ("actor",), ("wm", "critic")),     # the actor alone
+])
+def test_a_rate_of_their_own_holds_only_those_nets(rate, held, moved):
     obs_space, act_space = _spaces(True)
     batch = _batch(obs_space, act_space)
     agent = Agent(obs_space, act_space, AgentConfig.from_preset(
-        "tiny", **{**SMALL, "lr": 1e-3, "ac_lr": 0.0, "warmup": 0}))
+        "tiny", **{**SMALL, "lr": 1e-3, rate: 0.0, "warmup": 0}))
     groups = agent.opts["all"].param_groups
     assert [g["lr"] for g in groups] == [1e-3, 0.0]
-    actor = [p.detach().clone() for p in agent.actor.parameters()]
-    wm = [p.detach().clone() for p in agent.wm.parameters()]
-    agent.train(batch)
-    assert all(torch.equal(a, p) for a, p in zip(actor, agent.actor.parameters(), strict=True))
-    assert any(not torch.equal(a, p) for a, p in zip(wm, agent.wm.parameters(), strict=True))
-
-
-def test_a_policy_rate_holds_the_actor_alone_and_keeps_the_critic_with_the_models():
-    obs_space, act_space = _spaces(True)
-    batch = _batch(obs_space, act_space)
-    agent = Agent(obs_space, act_space, AgentConfig.from_preset(
-        "tiny", **{**SMALL, "lr": 1e-3, "policy_lr": 0.0, "warmup": 0}))
-    groups = agent.opts["all"].param_groups
-    assert [g["lr"] for g in groups] == [1e-3, 0.0]
-    assert len(groups[1]["params"]) == len(list(agent.actor.parameters()))
+    nets = {"wm": agent.wm, "actor": agent.actor, "critic": agent.critic}
+    assert len(groups[1]["params"]) == sum(len(list(nets[n].parameters())) for n in held)
     with torch.no_grad():  # a non-zero critic output, so its first update moves it
         agent.critic.net.out.weight.normal_(0.0, 0.1)
-    actor = [p.detach().clone() for p in agent.actor.parameters()]
-    critic = [p.detach().clone() for p in agent.critic.parameters()]
+    before = {n: [p.detach().clone() for p in net.parameters()] for n, net in nets.items()}
     agent.train(batch)
-    assert all(torch.equal(a, p) for a, p in zip(actor, agent.actor.parameters(), strict=True))
-    assert any(not torch.equal(c, p)
-               for c, p in zip(critic, agent.critic.parameters(), strict=True))
+    for n, net in nets.items():
+        same = [torch.equal(a, p) for a, p in zip(before[n], net.parameters(), strict=True)]
+        assert all(same) if n in held else not all(same), n
 
 
 def test_agent_nonfinite_loss_is_named():
