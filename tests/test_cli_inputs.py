@@ -207,6 +207,20 @@ def test_readme_commands_run(chip, tmp_path, capsys, monkeypatch):
     assert json.loads((run / "diagnose.json").read_text())["checkpoint"] == str(newest)
 
 
+def test_readme_per_env_commands_resolve_each_env(tmp_path, capsys, monkeypatch):
+    """The README's table of what the agent needs per registered env: each row's command
+    resolves (``--dry-run``) to that env, and every registered env has a row."""
+    monkeypatch.chdir(tmp_path)
+    text = README.read_text()
+    table = text[text.index("What the agent needs on each registered env"):]
+    table = table[:table.index("\n\n", table.index("| env |"))]
+    rows = re.findall(r"^\| `([\w-]+)`[^|]*\| `(microdreamer train[^`]*)` \|", table, re.M)
+    assert sorted(env for env, _ in rows) == sorted(SIM_ENVS)
+    for env, command in rows:
+        assert main([*command.split()[1:], "--dry-run"]) == 0, command
+        assert f"env: microdreamer/{env}" in capsys.readouterr().out, command
+
+
 # ------------------------------------------------------------------ bad config input
 BAD = [
     (["total_steps=abc"], "total_steps='abc' is not an integer"),
