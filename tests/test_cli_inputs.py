@@ -233,6 +233,9 @@ BAD = [
                          "total_steps?"),
     (["agent.lrr=0.1"], "agent.lrr is not an agent setting (did you mean agent.lr?)"),
     (["agent.lr=abc"], "agent.lr='abc' is not a number: e.g. agent.lr=4e-05"),
+    (["agent.policy_lr=abc"], "agent.policy_lr='abc' is not a number: e.g. "
+                              "agent.policy_lr=1e-4 (or null)"),
+    (["agent.policy_lr=-1"], "policy_lr=-1.0 must be >= 0 (a learning rate"),
     (["agent.fused_norm=maybe"], "agent.fused_norm='maybe' is not true or false"),
     (["agent.vector_scale=minmax"], "vector_scale must be 'bounds' or 'symlog'"),
     (["env_kwargs.max_step=3"], "env_kwargs.max_step is not an option of "

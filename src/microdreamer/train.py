@@ -273,7 +273,9 @@ def check_config(cfg: TrainConfig, resume: bool = False) -> AgentConfig:
         kind = _AGENT_KINDS.get(str(field_.type))
         if kind and field_.name in cfg.agent:
             default = getattr(defaults, field_.name)
-            example = f"agent.{field_.name}={'null' if default is None else default}"
+            # an optional number's example is a number, "(or null)" follows it
+            shown = ("1e-4" if kind == "float?" else "null") if default is None else default
+            example = f"agent.{field_.name}={shown}"
             cfg.agent[field_.name] = _checked(f"agent.{field_.name}", cfg.agent[field_.name],
                                               kind, None, example)
     try:

@@ -188,6 +188,10 @@ class AgentConfig:
                              f"{self.vector_scale!r}")
         if self.optimizer not in ("laprop", "adam"):
             raise ValueError(f"optimizer must be 'laprop' or 'adam', not {self.optimizer!r}")
+        for key in ("lr", "ac_lr", "policy_lr"):  # 0 holds those nets still (tests do)
+            rate = getattr(self, key)
+            if rate is not None and not rate >= 0:
+                raise ValueError(f"{key}={rate} must be >= 0 (a learning rate; e.g. 1e-3)")
         unknown = set(self.loss_scales) - set(_default_scales())
         if unknown:
             raise ValueError(f"unknown loss scale(s) {sorted(unknown)}")
