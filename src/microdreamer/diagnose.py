@@ -1,6 +1,6 @@
 """World-model diagnostics: does the model know what the actor is optimising?
 
-Three checks on fresh episodes of the agent's own (sampled) policy:
+Four checks on fresh episodes of the agent's own (sampled) policy:
 
 * ``reconstruction``: decoder error of each vector key from the posterior (mean absolute
   error in the key's units) and the image MSE, i.e. whether the latent kept the state.
@@ -29,8 +29,8 @@ Three checks on fresh episodes of the agent's own (sampled) policy:
 
 * ``actions``: how often the sampled policy took each discrete action over the episodes.
   One action in nearly every step, whatever the state (``top_share`` >= 0.9), is a policy
-  collapsed onto that action, not a plan: how the recipe's unsolved tasks looked for
-  thousands of env steps after the random prefill (README, "Learning").
+  collapsed onto that action, not a plan: how the shipped defaults collected 1,000-4,500
+  env steps after the random prefill on every registered env (README, "Learning").
 
 This is how the maze's learning problem was found (``README`` and the issue notes): at a
 reconstruction scale of 1 the vector model kept ~6 px of position and imagined returns
@@ -237,7 +237,7 @@ def _corr(a: list[float], b: list[float]) -> float | None:
 def diagnose(agent: Agent, env: gym.Env, episodes: int = 3, states: int = 8,
              horizon: int = 6, rollouts: int = 8, candidates: int = 8, seed: int = 0
              ) -> dict[str, Any]:
-    """Run the three checks of this module's docstring; returns a JSON-ready report.
+    """Run the four checks of this module's docstring; returns a JSON-ready report.
 
     ``states`` states are taken at evenly spaced steps of the first half of the episode
     limit, from the first episode that reaches each step; each costs
