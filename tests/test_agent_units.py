@@ -324,6 +324,38 @@ def test_a_rate_of_their_own_holds_only_those_nets(rate, held, moved):
         assert all(same) if n in held else not all(same), n
 
 
+def test_a_world_model_head_start_trains_the_model_alone_first():
+    obs_space, act_space = _spaces(True)
+    batch = _batch(obs_space, act_space)
+    agent = Agent(obs_space, act_space, AgentConfig.from_preset(
+        "tiny", **{**SMALL, "lr": 1e-3, "warmup": 0, "wm_head_start": 2}))
+    opt = agent.opts["all"]
+    # the model's group is its own, so the actor's and critic's step counts start with them
+    assert len(opt.param_groups) == 2
+    assert len(opt.param_groups[0]["params"]) == len(list(agent.wm.parameters()))
+    with torch.no_grad():  # a non-zero critic output, so its first update moves it
+        agent.critic.net.out.weight.normal_(0.0, 0.1)
+    nets = {"wm": agent.wm, "actor": agent.actor, "critic": agent.critic}
+
+    def moved() -> dict[str, bool]:
+        before = {n: [p.detach().clone() for p in net.parameters()] for n, net in nets.items()}
+        metrics = agent.train(batch)
+        return {n: not all(torch.equal(a, p) for a, p in zip(
+            before[n], net.parameters(), strict=True)) for n, net in nets.items()}, metrics
+
+    for _ in range(2):
+        change, metrics = moved()
+        assert change == {"wm": True, "actor": False, "critic": False}
+        assert "loss/policy" not in metrics
+    change, metrics = moved()
+    assert change == {"wm": True, "actor": True, "critic": True}
+    assert np.isfinite(metrics["loss/policy"])
+    first = opt.param_groups[1]["params"][0]
+    assert float(opt.state[first]["step"]) == 1  # bias-corrected from its own first step
+    with pytest.raises(ValueError, match="wm_head_start"):
+        AgentConfig.from_preset("tiny", wm_head_start=-1)
+
+
 def test_agent_nonfinite_loss_is_named():
     obs_space, act_space = _spaces(True)
     agent = Agent(obs_space, act_space, AgentConfig.from_preset("tiny", **SMALL))

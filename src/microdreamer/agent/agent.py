@@ -112,7 +112,10 @@ class Agent:
             for params, lr in ((self.wm.parameters(), cfg.lr),
                                (self.actor.parameters(), actor_lr),
                                (self.critic.parameters(), critic_lr)):
-                same = next((g for g in groups if g["lr"] == lr), None)
+                # with a head start the world model keeps a group of its own: a group's
+                # LaProp step count (its bias correction) must start with its nets' gradients
+                same = next((g for g in groups if g["lr"] == lr
+                             and not (cfg.wm_head_start and groups.index(g) == 0)), None)
                 if same is None:
                     groups.append({"params": list(params), "lr": lr})
                 else:
@@ -349,12 +352,13 @@ class Agent:
             losses, deters, stochs, metrics = self.wm.loss(
                 data["obs"], data["action"], data["reward"], data["is_first"],
                 data["is_terminal"])
-            ac_losses, ac_metrics, start = self._imagine(
-                deters.detach().flatten(0, 1), stochs.detach().flatten(0, 1),
-                data["is_terminal"].flatten())
-            losses.update(ac_losses)
-            metrics.update(ac_metrics)
-            losses["repval"] = self._replay_value(data, start)
+            if self.step >= cfg.wm_head_start:
+                ac_losses, ac_metrics, start = self._imagine(
+                    deters.detach().flatten(0, 1), stochs.detach().flatten(0, 1),
+                    data["is_terminal"].flatten())
+                losses.update(ac_losses)
+                metrics.update(ac_metrics)
+                losses["repval"] = self._replay_value(data, start)
         total = sum(cfg.loss_scales[k] * v for k, v in losses.items())
         vals = torch.stack([v.detach().float() for v in losses.values()])
         if not bool(torch.isfinite(vals).all()):

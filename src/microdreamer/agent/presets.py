@@ -106,6 +106,9 @@ class AgentConfig:
     # the imagined returns' bootstrap and the actor's baseline: the critic (the reference's
     # imag_loss slowtar=False) or its slow EMA copy (True)
     slow_target: bool = True
+    # updates that train the world model alone before the actor and critic start, so they
+    # do not optimise a model that does not yet know the state (README, "Learning"); 0: none
+    wm_head_start: int = 0
     retnorm_decay: float = 0.99
     retnorm_limit: float = 1.0
     retnorm_perc: tuple[float, float] = (5.0, 95.0)
@@ -188,6 +191,9 @@ class AgentConfig:
                              f"{self.vector_scale!r}")
         if self.optimizer not in ("laprop", "adam"):
             raise ValueError(f"optimizer must be 'laprop' or 'adam', not {self.optimizer!r}")
+        if not (isinstance(self.wm_head_start, int) and self.wm_head_start >= 0):
+            raise ValueError(f"wm_head_start={self.wm_head_start!r} must be a whole number "
+                             "of updates >= 0 (e.g. 500; 0: no head start)")
         for key in ("lr", "ac_lr", "policy_lr"):  # 0 holds those nets still (tests do)
             rate = getattr(self, key)
             if rate is not None and not rate >= 0:
