@@ -337,7 +337,7 @@ def test_a_world_model_head_start_trains_the_model_alone_first():
         agent.critic.net.out.weight.normal_(0.0, 0.1)
     nets = {"wm": agent.wm, "actor": agent.actor, "critic": agent.critic}
 
-    def moved() -> dict[str, bool]:
+    def moved() -> tuple[dict[str, bool], dict[str, float]]:
         before = {n: [p.detach().clone() for p in net.parameters()] for n, net in nets.items()}
         metrics = agent.train(batch)
         return {n: not all(torch.equal(a, p) for a, p in zip(

@@ -114,8 +114,8 @@ class Agent:
                                (self.critic.parameters(), critic_lr)):
                 # with a head start the world model keeps a group of its own: a group's
                 # LaProp step count (its bias correction) must start with its nets' gradients
-                same = next((g for g in groups if g["lr"] == lr
-                             and not (cfg.wm_head_start and groups.index(g) == 0)), None)
+                shared = groups[1:] if cfg.wm_head_start else groups
+                same = next((g for g in shared if g["lr"] == lr), None)
                 if same is None:
                     groups.append({"params": list(params), "lr": lr})
                 else:
