@@ -50,6 +50,20 @@ def test_sync_ratio_matches_config(tmp_path):
     assert any("train_ratio_achieved" in r for r in lines)
 
 
+def test_the_log_line_shows_the_evaluation_made_at_its_step(tmp_path):
+    cfg = micro_cfg(tmp_path, eval_every=40, log_every=40)
+    shown = []  # (the log line's env step, the step of the evaluation it reports)
+
+    def progress(trainer, record, rate):
+        shown.append((trainer.env_steps, trainer.history[-1]["step"] if trainer.history
+                      else None))
+
+    train(cfg, progress=progress)
+    after_prefill = [(step, evaluated) for step, evaluated in shown if step >= cfg.prefill]
+    assert [step for step, _ in after_prefill] == list(range(cfg.prefill, cfg.total_steps + 1, 40))
+    assert all(evaluated == step for step, evaluated in after_prefill), shown
+
+
 def test_replay_records_episode_boundaries(tmp_path):
     cfg = micro_cfg(tmp_path, total_steps=120, train_ratio=0.5)
     train(cfg)

@@ -664,17 +664,19 @@ class Trainer:
 
     def periodic(self, metrics: dict[str, float], progress: Any | None = None,
                  eval_lock: Any | None = None) -> dict[str, float] | None:
-        """The training loops' periodic work, in order: the log line every ``log_every`` env
-        steps (with ``metrics``, the last update's), a checkpoint when due, an evaluation
-        when due (holding ``eval_lock`` if given); returns the evaluation's result."""
+        """The training loops' periodic work, in order: a checkpoint when due, an evaluation
+        when due (holding ``eval_lock`` if given), the log line every ``log_every`` env steps
+        (with ``metrics``, the last update's, and the evaluation just made); returns the
+        evaluation's result."""
+        self.maybe_checkpoint()
+        with eval_lock if eval_lock is not None else contextlib.nullcontext():
+            result = self.maybe_evaluate()
         if self.env_steps - self._last_log >= self.cfg.log_every:
             self._last_log = self.env_steps
             t0, steps0 = self._rate_from
             rate = (self.env_steps - steps0) / max(time.time() - t0, 1e-9)
             self.log_progress(metrics, rate, progress)
-        self.maybe_checkpoint()
-        with eval_lock if eval_lock is not None else contextlib.nullcontext():
-            return self.maybe_evaluate()
+        return result
 
     def finish(self) -> dict[str, Any]:
         """Final evaluation (unless one just ran), checkpoint, summary."""
