@@ -16,7 +16,8 @@ def _trainer(env_steps=0, updates=0, mode="sync", history=()):
     t = SimpleNamespace(cfg=cfg, env_steps=env_steps, updates=updates, history=list(history),
                         env_seconds=0.0, env_steps_timed=0, update_seconds=0.0,
                         updates_timed=0, episodes=0)
-    t.updates_due = lambda n: n * 0.125          # ratio 128 at a 16x64 batch
+    # ratio 128 at a 16x64 batch: 0.125 updates per env step after the prefill
+    t.updates_left = lambda: max((cfg.total_steps - cfg.prefill) * 0.125 - t.updates, 0.0)
     t.achieved_ratio = lambda: 128.0 * t.updates / max(t.env_steps - cfg.prefill, 1) * 8
     return t
 

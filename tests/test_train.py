@@ -17,6 +17,7 @@ from microdreamer.agent import AgentConfig
 from microdreamer.cli import CONFIGS, load_config
 from microdreamer.parallel import AdaptiveRatio
 from microdreamer.replay import Replay
+from microdreamer.runs import load_checkpoint
 from microdreamer.train import ConfigError, TrainConfig, Trainer, train
 
 # A micro agent: the loop logic under test does not depend on the model's size.
@@ -136,6 +137,35 @@ def test_parallel_ratio_stays_in_bounds(tmp_path, delay):
     ratio = trained / (summary["env_steps"] - cfg.prefill)
     # The actor waits below min_ratio; the learner pauses above the target (<= max_ratio).
     assert cfg.min_ratio * 0.7 <= ratio <= cfg.max_ratio * 1.2, summary
+
+
+@pytest.mark.parametrize("mode", ["sync", "parallel"])
+def test_the_world_model_head_start_runs_on_the_prefill_outside_the_ratio(tmp_path, mode):
+    head_start = 20
+    cfg = micro_cfg(tmp_path, mode=mode, agent={**MICRO, "wm_head_start": head_start},
+                    min_ratio=2.0, max_ratio=6.0)
+    seen = []  # (env steps, head-start updates so far), at every tick of the loop
+
+    class Watch:
+        def tick(self, trainer):
+            seen.append((trainer.env_steps, trainer.head_start_updates))
+
+        def log(self, trainer, record, rate):
+            pass
+
+    summary = train(cfg, progress=Watch())
+    state = load_checkpoint(sorted((Path(cfg.run_dir) / "checkpoints").glob("ckpt-*.pt"))[-1])
+    assert state["head_start_updates"] == head_start
+    # the policy does not act while the head start runs: no env step past the prefill
+    # (but the one step in flight when it began)
+    during = [steps for steps, done in seen if done < head_start and done > 0]
+    assert during and max(during) <= cfg.prefill + cfg.num_envs, seen
+    # and the ratio counts the updates after it only
+    trained = (summary["updates"] - head_start) * cfg.batch_size * cfg.batch_length
+    assert summary["train_ratio_achieved"] == pytest.approx(
+        trained / (summary["env_steps"] - cfg.prefill))
+    if mode == "sync":
+        assert summary["train_ratio_achieved"] == pytest.approx(cfg.train_ratio, abs=0.3)
 
 
 @pytest.mark.parametrize("name", sorted(p.stem for p in CONFIGS.glob("*.yaml")))

@@ -52,8 +52,7 @@ class TrainProgress:
         steps = max(trainer.env_steps_timed, 1)
         t_env = trainer.env_seconds / steps
         left_env = max(cfg.total_steps - trainer.env_steps, 0)
-        planned = trainer.updates_due(max(cfg.total_steps - cfg.prefill, 0))
-        left_updates = max(planned - trainer.updates, 0.0)
+        left_updates = trainer.updates_left()
         if trainer.updates_timed == 0:
             return None if left_updates > 0 else left_env * t_env
         t_update = trainer.update_seconds / trainer.updates_timed

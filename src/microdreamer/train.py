@@ -473,6 +473,9 @@ class Trainer:
         self.ckpts = self.run.checkpoints(keep_last=3, mode="max")
         self.env_steps = 0
         self.updates = 0
+        # of them, the world model's head start (agent.wm_head_start): trained on the
+        # prefill before the policy acts, outside the training ratio
+        self.head_start_updates = 0
         self.episodes = 0
         # Measured costs of this process's work (for the progress bar's ETA). The first
         # updates of a process are not timed: they carry one-time warm-up (kernel
@@ -517,8 +520,9 @@ class Trainer:
     def checkpoint_state(self) -> dict[str, Any]:
         """Everything needed to continue: agent (with optimiser), counters."""
         return {"agent": self.agent.state_dict(), "env_steps": self.env_steps,
-                "updates": self.updates, "episodes": self.episodes,
-                "replay_added": self.replay.num_steps_added, "best_success": self.best_success}
+                "updates": self.updates, "head_start_updates": self.head_start_updates,
+                "episodes": self.episodes, "replay_added": self.replay.num_steps_added,
+                "best_success": self.best_success}
 
     def save(self, score: float | None = None) -> Path:
         """Write a checkpoint (atomic; keeps the last 3 and the best by eval success)."""
@@ -542,6 +546,7 @@ class Trainer:
 
             state = load_checkpoint(latest)
             self.updates = int(state["updates"])
+            self.head_start_updates = int(state.get("head_start_updates", 0))
             self.episodes = int(state["episodes"])
             self.best_success = float(state["best_success"])
         # Every stepped record is in the replay, checkpointed or not.
@@ -552,6 +557,7 @@ class Trainer:
     # ------------------------------------------------------------------ training
     def train_step(self) -> dict[str, float]:
         """One gradient update on a replay batch; stops the run on non-finite losses."""
+        head_start = self.head_start_left() > 0
         t0 = time.perf_counter()
         batch = self.replay.sample(self.batch_size, self.batch_length)
         try:
@@ -562,7 +568,9 @@ class Trainer:
                                    f"{self.ckpts.latest()}") from None
             raise
         self.updates += 1
-        if self._warmup_updates:
+        if head_start:  # cheaper (no imagination): not timed, so the ETA keeps full updates
+            self.head_start_updates += 1
+        elif self._warmup_updates:
             self._warmup_updates -= 1
         else:
             seconds = time.perf_counter() - t0
@@ -575,6 +583,18 @@ class Trainer:
     def updates_due(self, new_env_steps: int) -> float:
         """Updates owed for ``new_env_steps`` at the configured ratio."""
         return new_env_steps * self.cfg.train_ratio / (self.batch_size * self.batch_length)
+
+    def head_start_left(self) -> int:
+        """World-model-only updates still to run before the actor and critic train
+        (``agent.wm_head_start``; none for an ``init_checkpoint`` agent past them)."""
+        return max(self.agent_cfg.wm_head_start - self.agent.step, 0)
+
+    def updates_left(self) -> float:
+        """Updates still to run: those the ratio owes until ``total_steps``, and the head
+        start's."""
+        planned = self.updates_due(max(self.cfg.total_steps - self.cfg.prefill, 0))
+        return max(planned - (self.updates - self.head_start_updates), 0.0) + \
+            self.head_start_left()
 
     def maybe_evaluate(self, force: bool = False) -> dict[str, float] | None:
         """Evaluate (and checkpoint) every ``eval_every`` env steps."""
@@ -605,8 +625,9 @@ class Trainer:
             self.save()
 
     def achieved_ratio(self) -> float:
-        """Replayed steps trained per env step since training began (after prefill)."""
-        trained = self.updates * self.batch_size * self.batch_length
+        """Replayed steps trained per env step since training began (after prefill; the
+        world model's head start is not counted: the loops run it before the policy acts)."""
+        trained = (self.updates - self.head_start_updates) * self.batch_size * self.batch_length
         return trained / max(self.env_steps - self.cfg.prefill, 1)
 
     def reached_target(self) -> bool:
@@ -687,6 +708,26 @@ class Trainer:
         self.replay.flush()
         return self.summary()
 
+    def run_head_start(self, progress: Any | None = None) -> dict[str, float] | None:
+        """The world model's head start, all at once on the replay (the prefill) before the
+        policy acts: the actor then starts on a model that knows where the robot is, instead
+        of committing to one action in the position-blind model of the first few hundred
+        updates (README, "Learning"). Returns the last update's metrics (None if no head
+        start is left). The parallel and Ray loops get the same from their ratio control:
+        the head start is not in the achieved ratio, so the actors wait meanwhile."""
+        left = self.head_start_left()
+        if not left:
+            return None
+        print(f"world-model head start: {left} updates on {len(self.replay)} replayed steps "
+              "before the policy acts")
+        tick = getattr(progress, "tick", None)
+        metrics = None
+        for _ in range(left):
+            metrics = self.train_step()
+            if tick is not None:
+                tick(self)
+        return metrics
+
     def run_loop(self, progress: Any | None = None) -> dict[str, Any]:
         """The synchronous loop: step all envs, add to replay, train at the fixed ratio."""
         cfg = self.cfg
@@ -700,6 +741,7 @@ class Trainer:
             if tick is not None:
                 tick(self)
             if self.env_steps >= cfg.prefill and len(self.replay) >= self.batch_length:
+                metrics = self.run_head_start(progress) or metrics
                 owed += self.updates_due(n)
                 while owed >= 1.0:
                     metrics = self.train_step()
