@@ -186,6 +186,20 @@ def test_lambda_return_matches_recursion():
     assert torch.allclose(one, rew[:, 1:] + live[:, 1:] * val[:, 1:])
 
 
+def test_laprop_corrects_a_tensor_that_starts_later_from_its_own_first_step():
+    early, late = torch.nn.Parameter(torch.ones(3)), torch.nn.Parameter(torch.ones(3))
+    opt = LaProp([early, late], lr=0.1, agc=0.0, warmup=0)
+    for step in range(4):
+        early.grad = torch.full((3,), 0.5)
+        late.grad = torch.full((3,), 2.0) if step == 3 else None  # held back three steps
+        before = late.detach().clone()
+        opt.step()
+    # LaProp's first bias-corrected step is the rate times the gradient's sign; with the
+    # early tensor's count (4) it would be about 0.37 of it
+    assert torch.allclose(before - late.detach(), torch.full((3,), 0.1))
+    assert float(opt.state[late]["step"]) == 1 and float(opt.state[early]["step"]) == 4
+
+
 def test_laprop_first_step_and_agc():
     p = torch.nn.Parameter(torch.tensor([1.0, -2.0, 3.0]))
     opt = LaProp([p], lr=0.1, eps=1e-20, agc=0.0, warmup=0)
@@ -330,9 +344,7 @@ def test_a_world_model_head_start_trains_the_model_alone_first():
     agent = Agent(obs_space, act_space, AgentConfig.from_preset(
         "tiny", **{**SMALL, "lr": 1e-3, "warmup": 0, "wm_head_start": 2}))
     opt = agent.opts["all"]
-    # the model's group is its own, so the actor's and critic's step counts start with them
-    assert len(opt.param_groups) == 2
-    assert len(opt.param_groups[0]["params"]) == len(list(agent.wm.parameters()))
+    assert len(opt.param_groups) == 1  # the same layout (and checkpoints) as without one
     with torch.no_grad():  # a non-zero critic output, so its first update moves it
         agent.critic.net.out.weight.normal_(0.0, 0.1)
     nets = {"wm": agent.wm, "actor": agent.actor, "critic": agent.critic}
@@ -350,7 +362,7 @@ def test_a_world_model_head_start_trains_the_model_alone_first():
     change, metrics = moved()
     assert change == {"wm": True, "actor": True, "critic": True}
     assert np.isfinite(metrics["loss/policy"])
-    first = opt.param_groups[1]["params"][0]
+    first = next(agent.actor.parameters())
     assert float(opt.state[first]["step"]) == 1  # bias-corrected from its own first step
     with pytest.raises(ValueError, match="wm_head_start"):
         AgentConfig.from_preset("tiny", wm_head_start=-1)

@@ -237,6 +237,9 @@ BAD = [
                               "agent.policy_lr=1e-4 (or null)"),
     (["agent.policy_lr=-1"], "policy_lr=-1.0 must be >= 0 (a learning rate"),
     (["agent.fused_norm=maybe"], "agent.fused_norm='maybe' is not true or false"),
+    (["agent.wm_head_start=soon"], "agent.wm_head_start='soon' is not an integer: e.g. "
+                                   "agent.wm_head_start=0 or prefill"),
+    (["agent.wm_head_start=-5"], "wm_head_start=-5 must be a whole number of updates"),
     (["agent.vector_scale=minmax"], "vector_scale must be 'bounds' or 'symlog'"),
     (["env_kwargs.max_step=3"], "env_kwargs.max_step is not an option of "
                                 "microdreamer/Maze-v0 (did you mean env_kwargs.max_steps?)"),

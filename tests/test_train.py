@@ -13,12 +13,18 @@ import numpy as np
 import pytest
 
 import microdreamer  # noqa: F401 - registers the environments
-from microdreamer.agent import AgentConfig
 from microdreamer.cli import CONFIGS, load_config
 from microdreamer.parallel import AdaptiveRatio
 from microdreamer.replay import Replay
 from microdreamer.runs import load_checkpoint
-from microdreamer.train import ConfigError, TrainConfig, Trainer, train
+from microdreamer.train import (
+    ConfigError,
+    TrainConfig,
+    Trainer,
+    agent_config,
+    check_config,
+    train,
+)
 
 # A micro agent: the loop logic under test does not depend on the model's size.
 MICRO = dict(deter=32, hidden=32, stoch=4, classes=4, blocks=1, units=32, cnn_depth=4,
@@ -168,12 +174,22 @@ def test_the_world_model_head_start_runs_on_the_prefill_outside_the_ratio(tmp_pa
         assert summary["train_ratio_achieved"] == pytest.approx(cfg.train_ratio, abs=0.3)
 
 
+def test_a_head_start_of_prefill_is_the_updates_the_ratio_owes_the_prefill(tmp_path):
+    cfg = micro_cfg(tmp_path, agent={**MICRO, "wm_head_start": "prefill"}, prefill=80,
+                    train_ratio=4.0, batch_size=2, batch_length=8)
+    assert agent_config(cfg).wm_head_start == 20  # 80 steps * 4 / (2 * 8)
+    assert check_config(cfg).wm_head_start == 20
+    # the default run: 4,000 prefill steps at ratio 64 on 16 x 16 batches
+    default = TrainConfig(**load_config("default", {}))
+    assert agent_config(default).wm_head_start == 1000
+
+
 @pytest.mark.parametrize("name", sorted(p.stem for p in CONFIGS.glob("*.yaml")))
 def test_every_shipped_config_builds_its_run_and_agent_config(name):
     # a typo in a preset (an unknown field or agent setting) fails here, not an hour into
     # a benchmark; the environment id must be registered too
     cfg = TrainConfig(**load_config(name, {}))
-    AgentConfig.from_preset(cfg.preset, **cfg.agent)
+    agent_config(cfg)
     assert cfg.env in gym.registry
 
 

@@ -238,6 +238,27 @@ def resolve_env_id(name: str) -> str:
                       "Gymnasium id works too (CartPole-v1)")
 
 
+#: ``agent.wm_head_start``'s value for "the updates the training ratio owes the prefill"
+HEAD_START_OF_PREFILL = "prefill"
+
+
+def agent_config(cfg: TrainConfig) -> AgentConfig:
+    """The run's AgentConfig: the preset with ``cfg.agent``'s overrides.
+
+    ``agent.wm_head_start: prefill`` becomes the updates the training ratio owes the
+    prefill's env steps, ``prefill * train_ratio / (batch_size * batch_length)``: the world
+    model gets the training its first data is due before the policy acts (1,000 updates for
+    the default run; a smoke run's short prefill gets a few).
+    """
+    agent = dict(cfg.agent)
+    if agent.get("wm_head_start") == HEAD_START_OF_PREFILL:
+        agent.pop("wm_head_start")
+        base = AgentConfig.from_preset(cfg.preset, **agent)
+        batch = (cfg.batch_size or base.batch_size) * (cfg.batch_length or base.batch_length)
+        agent["wm_head_start"] = round(cfg.prefill * cfg.train_ratio / batch)
+    return AgentConfig.from_preset(cfg.preset, **agent)
+
+
 def check_config(cfg: TrainConfig, resume: bool = False) -> AgentConfig:
     """The checks of a run config that need more than its values; creates nothing.
 
@@ -276,10 +297,14 @@ def check_config(cfg: TrainConfig, resume: bool = False) -> AgentConfig:
             # an optional number's example is a number, "(or null)" follows it
             shown = ("1e-4" if kind == "float?" else "null") if default is None else default
             example = f"agent.{field_.name}={shown}"
+            if field_.name == "wm_head_start":
+                if cfg.agent[field_.name] == HEAD_START_OF_PREFILL:
+                    continue
+                example += f" or {HEAD_START_OF_PREFILL} (the updates the ratio owes it)"
             cfg.agent[field_.name] = _checked(f"agent.{field_.name}", cfg.agent[field_.name],
                                               kind, None, example)
     try:
-        agent_cfg = AgentConfig.from_preset(cfg.preset, **cfg.agent)
+        agent_cfg = agent_config(cfg)
     except (TypeError, ValueError) as err:
         raise ConfigError(f"agent settings {cfg.agent}: {err}") from None
     if cfg.device != "auto":
@@ -460,7 +485,7 @@ class Trainer:
         probe = make_env(cfg)
         self.obs_space, self.act_space = probe.observation_space, probe.action_space
         probe.close()
-        self.agent_cfg = AgentConfig.from_preset(cfg.preset, **cfg.agent)
+        self.agent_cfg = agent_config(cfg)
         self.batch_size = cfg.batch_size or self.agent_cfg.batch_size
         self.batch_length = cfg.batch_length or self.agent_cfg.batch_length
         self.agent = Agent(self.obs_space, self.act_space, self.agent_cfg, device=self.device)

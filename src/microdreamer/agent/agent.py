@@ -112,10 +112,7 @@ class Agent:
             for params, lr in ((self.wm.parameters(), cfg.lr),
                                (self.actor.parameters(), actor_lr),
                                (self.critic.parameters(), critic_lr)):
-                # with a head start the world model keeps a group of its own: a group's
-                # LaProp step count (its bias correction) must start with its nets' gradients
-                shared = groups[1:] if cfg.wm_head_start else groups
-                same = next((g for g in shared if g["lr"] == lr), None)
+                same = next((g for g in groups if g["lr"] == lr), None)
                 if same is None:
                     groups.append({"params": list(params), "lr": lr})
                 else:

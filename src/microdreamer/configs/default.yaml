@@ -20,6 +20,11 @@ agent:
   # ac_lr=3e-5 so the policy did not commit to the model's early errors).
   lr: 1.0e-3
   warmup: 0
+  # The world model trains alone on the prefill first, the updates the ratio owes its 4,000
+  # steps (1,000) at once, before the policy acts. Without it the actor committed to one
+  # action within ~250 updates of a model that did not yet know the robot's position (README,
+  # "Learning"); with it Racetrack-v0 reached 90% on 3 of 3 seeds in 16k env steps (1 of 3).
+  wm_head_start: prefill
 num_envs: 8
 total_steps: 16000
 # Batch 16 x 16 at ratio 64: the same updates per env step as 16 x 32 at ratio 128, which
