@@ -1,6 +1,7 @@
 """SB3 baselines: each algorithm trains briefly and is scored by evaluate_policy."""
 
 import sys
+import tempfile
 from pathlib import Path
 
 import gymnasium as gym
@@ -72,6 +73,13 @@ def test_factory_of_a_plain_box_env():
     assert np.isnan(last["path_efficiency"])
     with pytest.raises(TypeError, match="not a gym.Env"):
         train_sb3(lambda: object(), "ppo", total_steps=10)
+
+
+def test_a_run_leaves_no_sb3_log_folder_in_the_temporary_directory(tmp_path, monkeypatch):
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where SB3's own logger writes
+    train_sb3("CartPole-v1", "ppo", total_steps=64, eval_episodes=1, device="cpu",
+              algo_kwargs={**SMALL, "n_steps": 32, "batch_size": 32, "n_epochs": 1})
+    assert not list(tmp_path.glob("SB3-*")), list(tmp_path.iterdir())
 
 
 def test_policy_choice():

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 import math
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
@@ -181,6 +182,7 @@ def train_sb3(env: str | Callable[..., gym.Env], algo: str = "ppo",
         raise ValueError(f"eval_episodes must be a positive integer, got {eval_episodes!r}")
     sb3 = _import_sb3()
     from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.logger import HumanOutputFormat, Logger
 
     env_kwargs = dict(env_kwargs or {})
     name = env if isinstance(env, str) else getattr(env, "__name__", "the env")
@@ -196,6 +198,8 @@ def train_sb3(env: str | Callable[..., gym.Env], algo: str = "ppo",
         cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "dqn": sb3.DQN}[algo_name]
         model = cls(policy or default_policy(train_env.observation_space), train_env,
                     seed=seed, device=device, verbose=verbose, **kwargs)
+        # a logger of our own: SB3's default one makes an empty /tmp/SB3-<date> folder per run
+        model.set_logger(Logger(None, [HumanOutputFormat(sys.stdout)] if verbose else []))
         eval_env = _make(env, env_kwargs)
         history: list[dict[str, Any]] = []
         started = time.time()
