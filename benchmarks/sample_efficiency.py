@@ -375,6 +375,15 @@ def seeds_of(p: argparse.ArgumentParser, text: str | None, quick: bool,
 SCHEDULE_KEYS = ("budget", "eval_every", "eval_episodes")
 
 
+def changed_agent_settings(r: dict, args: argparse.Namespace) -> str:
+    """The agent settings in which a kept microdreamer run differs from the shipped
+    defaults ("" if none): a run of other settings does not measure today's defaults."""
+    now = agent_config(r["env"], r["seed"], schedule(args, r["env"]), 1, args.quick)["agent"]
+    now, then = json.loads(json.dumps(now)), r.get("agent") or {}
+    return ", ".join(f"{k}: {then.get(k)!r} then, {now.get(k)!r} now"
+                     for k in sorted({*now, *then}) if now.get(k) != then.get(k))
+
+
 def previous_runs(p: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[list[dict], dict]:
     """The finished runs of ``--add-to``'s results (kept, not rerun; a run two of them hold is
     taken from the first) and what they recorded of their provenance; an argparse error if
@@ -404,6 +413,14 @@ def previous_runs(p: argparse.ArgumentParser, args: argparse.Namespace) -> tuple
                         + ", ".join(f"{k} {r.get(k)}" for k in keys) + "; this run uses "
                         + ", ".join(f"{k} {want[k]}" for k in keys)
                         + ": give the same --budget, --eval-every and --eval-episodes")
+            if r["method"] == "microdreamer":
+                changed = changed_agent_settings(r, args)
+                if changed:
+                    print(f"[{NAME}] --add-to {path}: its microdreamer run on {r['env']} (seed "
+                          f"{r['seed']}) trained with other agent settings than today's "
+                          f"defaults ({changed}); not kept, so it runs again if asked for",
+                          flush=True)
+                    continue
             rows.setdefault((r["method"], r["env"], r["seed"]), r)
         earlier = record["detail"].get("added_to", {})
         provenance["commands"] += [*earlier.get("commands", []), record.get("command")]

@@ -135,6 +135,26 @@ def _run(*argv):
                           capture_output=True, text=True, timeout=300, cwd=ROOT)
 
 
+def test_add_to_runs_again_an_agent_run_of_other_settings_than_the_defaults(tmp_path):
+    first, second = tmp_path / "first.json", tmp_path / "second.json"
+    assert _run("--methods", "microdreamer", "--seeds", "0", "--out", str(first)
+                ).returncode == 0
+    before = json.loads(first.read_text())
+    kept = _run("--methods", "microdreamer", "--seeds", "0", "--add-to", str(first),
+                "--out", str(second))
+    assert json.loads(second.read_text())["detail"]["runs"] == before["detail"]["runs"]
+    assert "not kept" not in kept.stdout
+    stale = json.loads(first.read_text())
+    stale["detail"]["runs"][0]["agent"]["lr"] = 0.5  # as if the defaults changed since
+    first.write_text(json.dumps(stale))
+    rerun = _run("--methods", "microdreamer", "--seeds", "0", "--add-to", str(first),
+                 "--out", str(second))
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    assert "lr: 0.5 then, 0.001 now); not kept" in rerun.stdout
+    row = json.loads(second.read_text())["detail"]["runs"][0]
+    assert row["agent"] == before["detail"]["runs"][0]["agent"]  # trained again, today's
+
+
 def test_add_to_keeps_the_finished_runs_and_runs_only_the_rest(tmp_path):
     first, second = tmp_path / "first.json", tmp_path / "second.json"
     assert _run("--methods", "random", "--out", str(first)).returncode == 0
