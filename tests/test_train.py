@@ -71,6 +71,17 @@ def test_the_log_line_shows_the_evaluation_made_at_its_step(tmp_path):
     assert all(evaluated == step for step, evaluated in after_prefill), shown
 
 
+def test_the_same_seed_collects_the_same_prefill(tmp_path):
+    batches = []
+    for name in ("a", "b"):
+        cfg = micro_cfg(tmp_path, total_steps=80, prefill=80, run_dir=str(tmp_path / name))
+        train(cfg)
+        with Replay(Path(cfg.run_dir) / "replay", seed=0) as replay:
+            batches.append(replay.sample(4, 30))
+    assert np.array_equal(batches[0]["action"], batches[1]["action"])
+    assert np.array_equal(batches[0]["agent_xy"], batches[1]["agent_xy"])
+
+
 def test_replay_records_episode_boundaries(tmp_path):
     cfg = micro_cfg(tmp_path, total_steps=120, train_ratio=0.5)
     train(cfg)

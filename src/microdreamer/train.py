@@ -485,6 +485,7 @@ class Trainer:
         probe = make_env(cfg)
         self.obs_space, self.act_space = probe.observation_space, probe.action_space
         probe.close()
+        self.act_space.seed(cfg.seed)  # the prefill's random actions: the same run twice
         self.agent_cfg = agent_config(cfg)
         self.batch_size = cfg.batch_size or self.agent_cfg.batch_size
         self.batch_length = cfg.batch_length or self.agent_cfg.batch_length
@@ -576,6 +577,7 @@ class Trainer:
             self.best_success = float(state["best_success"])
         # Every stepped record is in the replay, checkpointed or not.
         self.env_steps = self.replay.num_steps_added
+        self.act_space.seed(self.cfg.seed + self.env_steps)  # a resumed prefill goes on afresh
         print(f"resumed {self.run.path}: {self.env_steps} env steps, {self.updates} updates, "
               f"replay {len(self.replay)} steps, checkpoint {latest}")
 
