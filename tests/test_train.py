@@ -71,15 +71,19 @@ def test_the_log_line_shows_the_evaluation_made_at_its_step(tmp_path):
     assert all(evaluated == step for step, evaluated in after_prefill), shown
 
 
-def test_the_same_seed_collects_the_same_prefill(tmp_path):
-    batches = []
+def test_the_same_seed_trains_the_same_run_on_one_thread(tmp_path):
+    batches, losses = [], []
     for name in ("a", "b"):
-        cfg = micro_cfg(tmp_path, total_steps=80, prefill=80, run_dir=str(tmp_path / name))
+        cfg = micro_cfg(tmp_path, total_steps=160, prefill=80, run_dir=str(tmp_path / name))
         train(cfg)
         with Replay(Path(cfg.run_dir) / "replay", seed=0) as replay:
             batches.append(replay.sample(4, 30))
+        lines = (Path(cfg.run_dir) / "metrics.jsonl").read_text().splitlines()
+        losses.append([json.loads(x).get("train/loss/total") for x in lines])
+    # the random prefill's actions too (they come from the seeded action space)
     assert np.array_equal(batches[0]["action"], batches[1]["action"])
     assert np.array_equal(batches[0]["agent_xy"], batches[1]["agent_xy"])
+    assert any(losses[0]) and losses[0] == losses[1]
 
 
 def test_replay_records_episode_boundaries(tmp_path):
