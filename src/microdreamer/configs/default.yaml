@@ -24,7 +24,7 @@ agent:
   # steps (1,000) at once, before the policy acts. Without it the actor committed to one
   # action within ~250 updates of a model that did not yet know the robot's position (README,
   # "Learning"); with it Racetrack-v0 reached 90% in 4 of 5 runs of 16k env steps (without:
-  # 1 of 3) and this run 1.00 at 6,000 env steps (9,000-12,000 without).
+  # 1 of 3) and this run 1.00 at 6,000 env steps (8,000-12,000 without).
   wm_head_start: prefill
 num_envs: 8
 total_steps: 16000
