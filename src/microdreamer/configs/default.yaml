@@ -23,7 +23,7 @@ agent:
   # The world model trains alone on the prefill first, the updates the ratio owes its 4,000
   # steps (1,000) at once, before the policy acts. Without it the actor committed to one
   # action within ~250 updates of a model that did not yet know the robot's position (README,
-  # "Learning"); with it Racetrack-v0 reached 90% in 4 of 5 runs of 16k env steps (without:
+  # "Learning"); with it Racetrack-v0 reached 90% in 5 of 6 runs of 16k env steps (without:
   # 1 of 3) and this run 1.00 at 6,000 env steps (8,000-12,000 without).
   wm_head_start: prefill
 num_envs: 8
