@@ -11,7 +11,16 @@ import torch
 
 import microdreamer  # noqa: F401  (registers the environments)
 from microdreamer.agent import Agent, AgentConfig
-from microdreamer.diagnose import _actor_report, _auc, _real_return, diagnose, summary_lines
+from microdreamer.diagnose import (
+    _actor_report,
+    _auc,
+    _real_return,
+    diagnose,
+    summary_lines,
+    updates_to_learn,
+    world_model_curve,
+)
+from microdreamer.train import TrainConfig, Trainer
 
 SMALL = dict(deter=64, hidden=32, units=32, cnn_depth=4, classes=4, stoch=4, blocks=2,
              warmup=0, encoder_keys=("agent_xy", "target_xy"),
@@ -121,3 +130,43 @@ def test_bad_arguments_are_named():
     env, agent = _setup()
     with pytest.raises(ValueError, match="horizon >= 1"):
         diagnose(agent, env, horizon=0)
+
+
+def _curve_trainer(tmp_path, head_start: int) -> Trainer:
+    return Trainer(TrainConfig(
+        env_kwargs={"layout_kwargs": {"cells": 2}, "max_steps": 30},
+        agent={**SMALL, "lr": 1e-3, "wm_head_start": head_start}, num_envs=2, prefill=256,
+        batch_size=4, batch_length=8, threads=1, run_dir=str(tmp_path / "run")))
+
+
+def test_the_world_model_curve_trains_only_the_model_on_the_prefill(tmp_path):
+    trainer = _curve_trainer(tmp_path, head_start=250)
+    actor = {k: v.clone() for k, v in trainer.agent.actor.state_dict().items()}
+    world_model = {k: v.clone() for k, v in trainer.agent.wm.state_dict().items()}
+    result = world_model_curve(trainer, updates=250, every=50, episodes=2)
+    trainer.close()
+    curve = result["curve"]
+    assert [p["updates"] for p in curve] == [0, 50, 100, 150, 200, 250]
+    # the prefill alone: no env step of a policy, the updates those of the head start
+    assert result["prefill_steps"] == trainer.env_steps == 256
+    assert trainer.updates == trainer.head_start_updates == 250
+    assert all(torch.equal(actor[k], v) for k, v in trainer.agent.actor.state_dict().items())
+    assert any(not torch.equal(world_model[k], v)
+               for k, v in trainer.agent.wm.state_dict().items())
+    # 2 held-out 30-step episodes, each closed by its final observation
+    assert result["held_out_steps"] == 2 * 31
+    assert set(result["spread"]) == {"agent_xy_mae", "target_xy_mae"}
+    assert all(0 < v < 1 for v in result["spread"].values())
+    # the model learns the target (constant within an episode) first: well below a
+    # constant guess's error within 250 updates (0.13 against 0.23 here)
+    assert updates_to_learn(result, "target_xy_mae", fraction=0.75) is not None
+    assert curve[-1]["target_xy_mae"] < curve[0]["target_xy_mae"]
+    assert updates_to_learn(result, "agent_xy_mae", fraction=1e-9) is None
+
+
+def test_the_world_model_curve_refuses_a_run_whose_actor_would_train(tmp_path):
+    trainer = _curve_trainer(tmp_path, head_start=5)
+    with pytest.raises(ValueError, match="wm_head_start \\(5\\) must be at least updates=30"):
+        world_model_curve(trainer, updates=30)
+    assert trainer.env_steps == 0  # refused before any env step
+    trainer.close()

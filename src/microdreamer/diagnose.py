@@ -40,7 +40,9 @@ correlated with real ones at ~0.1.
 from __future__ import annotations
 
 import copy
-from typing import Any
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -50,6 +52,9 @@ from scipy.stats import mannwhitneyu
 from .agent import Agent
 from .agent.nets import twohot_mean
 
+if TYPE_CHECKING:
+    from .train import Trainer
+
 
 def _auc(inside: np.ndarray, outside: np.ndarray) -> float | None:
     """P(a score of ``inside`` > one of ``outside``), ties counted half (Mann-Whitney U)."""
@@ -58,10 +63,12 @@ def _auc(inside: np.ndarray, outside: np.ndarray) -> float | None:
     return float(mannwhitneyu(inside, outside).statistic / (len(inside) * len(outside)))
 
 
-def _episode(agent: Agent, env: gym.Env, seed: int, keep_at: set[int]
-             ) -> tuple[dict[str, np.ndarray], dict[int, tuple]]:
-    """One sampled-policy episode as a (1, T) batch, plus step -> (env copy, obs, agent
-    state, is_first) at the steps in ``keep_at`` that it reaches (before the agent acts)."""
+def _episode(agent: Agent, env: gym.Env, seed: int, keep_at: set[int],
+             act: Callable | None = None) -> tuple[dict[str, np.ndarray], dict[int, tuple]]:
+    """One sampled-policy episode (or one of ``act(obs, state, is_first)``, the agent's
+    ``policy`` signature) as a (1, T) batch, plus step -> (env copy, obs, agent state,
+    is_first) at the steps in ``keep_at`` that it reaches (before the agent acts)."""
+    act = act or agent.policy
     obs, _ = env.reset(seed=seed)
     state, first = None, np.array([True])
     steps: dict[str, list] = {k: [] for k in agent.obs_keys}
@@ -72,7 +79,7 @@ def _episode(agent: Agent, env: gym.Env, seed: int, keep_at: set[int]
             steps[k].append(obs[k])
         if t in keep_at:
             kept[t] = (copy.deepcopy(env), obs, state, first.copy())
-        action, state = agent.policy({k: v[None] for k, v in obs.items()}, state, first)
+        action, state = act({k: v[None] for k, v in obs.items()}, state, first)
         obs, r, term, trunc, _ = env.step(action[0])
         first = np.array([False])
         if term or trunc:
@@ -293,6 +300,73 @@ def diagnose(agent: Agent, env: gym.Env, episodes: int = 3, states: int = 8,
         "actor": _actor_report(per_state),
         "per_state": per_state}
     return report
+
+
+def world_model_curve(trainer: Trainer, updates: int, every: int = 50, episodes: int = 8,
+                      seed: int = 0) -> dict[str, Any]:
+    """How fast the world model learns the state from the random prefill alone: the
+    trainer's prefill is collected (its random policy, its replay), then ``updates``
+    world-model-only updates run as in the head start (``Trainer.train_step``), and every
+    ``every`` updates the posterior's decoder error (:func:`diagnose`'s reconstruction and
+    reward checks) is scored on ``episodes`` held-out random-policy episodes.
+
+    ``spread``: each vector key's mean absolute deviation from its mean over the held-out
+    steps, the error of the best constant guess, which a model that has not yet learned
+    the key sits at. The trainer's ``agent.wm_head_start`` must cover ``updates``, so that
+    neither the actor nor the critic trains meanwhile.
+    """
+    from .train import Collector, make_env
+
+    if updates < 1 or every < 1 or episodes < 1:
+        raise ValueError("world_model_curve needs updates, every and episodes >= 1")
+    if trainer.head_start_left() < updates:
+        raise ValueError(f"the agent's wm_head_start ({trainer.agent_cfg.wm_head_start}) "
+                         f"must be at least updates={updates}, so that only the world model "
+                         "trains; set agent.wm_head_start")
+    agent, cfg = trainer.agent, trainer.cfg
+    collector = Collector(trainer, trainer.policy_fn(agent))
+    try:
+        while trainer.env_steps < cfg.prefill or len(trainer.replay) < trainer.batch_length:
+            collector.step()
+    finally:
+        collector.close()
+    env = make_env(cfg)
+    env.action_space.seed(seed)
+
+    def random_act(obs: dict, state: Any, is_first: np.ndarray) -> tuple[np.ndarray, Any]:
+        return np.asarray(env.action_space.sample())[None], state
+
+    try:
+        # seeds far from the prefill's (cfg.seed + i), so no held-out episode is a replayed one
+        held_out = [_episode(agent, env, 10**6 + seed + ep, set(), random_act)[0]
+                    for ep in range(episodes)]
+    finally:
+        env.close()
+    spread = {}
+    for key in agent.obs_keys:
+        values = np.concatenate([b[key][0] for b in held_out]).astype(np.float64)
+        if values.ndim == 2:  # vectors; images are scored by their MSE alone
+            spread[f"{key}_mae"] = float(np.abs(values - values.mean(0)).mean())
+    curve, started = [], time.perf_counter()
+    for done in range(updates + 1):
+        if done % every == 0 or done == updates:
+            report = _posterior_report(agent, held_out)
+            curve.append({"updates": done, "wall_s": round(time.perf_counter() - started, 2),
+                          **report["reconstruction"],
+                          **{f"reward_{name}_auc": r["auc"]
+                             for name, r in report["reward"].items() if r["auc"] is not None}})
+        if done < updates:
+            trainer.train_step()
+    return {"prefill_steps": trainer.env_steps, "held_out_steps":
+            int(sum(b["reward"].shape[1] for b in held_out)), "spread": spread, "curve": curve}
+
+
+def updates_to_learn(result: dict[str, Any], key: str, fraction: float = 0.5) -> int | None:
+    """The first scored update count of a :func:`world_model_curve` result at which
+    ``key``'s error is at most ``fraction`` of its constant guess's (``spread``); None if
+    the curve never gets there."""
+    bound = fraction * result["spread"][key]
+    return next((p["updates"] for p in result["curve"] if p[key] <= bound), None)
 
 
 def summary_lines(report: dict[str, Any]) -> list[str]:

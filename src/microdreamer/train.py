@@ -616,12 +616,17 @@ class Trainer:
         (``agent.wm_head_start``; none for an ``init_checkpoint`` agent past them)."""
         return max(self.agent_cfg.wm_head_start - self.agent.step, 0)
 
+    @property
+    def ratio_updates(self) -> int:
+        """Updates the training ratio counts: all but the world model's head start, which
+        the loops run before the policy acts."""
+        return self.updates - self.head_start_updates
+
     def updates_left(self) -> float:
         """Updates still to run: those the ratio owes until ``total_steps``, and the head
         start's."""
         planned = self.updates_due(max(self.cfg.total_steps - self.cfg.prefill, 0))
-        return max(planned - (self.updates - self.head_start_updates), 0.0) + \
-            self.head_start_left()
+        return max(planned - self.ratio_updates, 0.0) + self.head_start_left()
 
     def maybe_evaluate(self, force: bool = False) -> dict[str, float] | None:
         """Evaluate (and checkpoint) every ``eval_every`` env steps."""
@@ -652,9 +657,9 @@ class Trainer:
             self.save()
 
     def achieved_ratio(self) -> float:
-        """Replayed steps trained per env step since training began (after prefill; the
-        world model's head start is not counted: the loops run it before the policy acts)."""
-        trained = (self.updates - self.head_start_updates) * self.batch_size * self.batch_length
+        """Replayed steps trained per env step since training began (after prefill), of
+        the ``ratio_updates``."""
+        trained = self.ratio_updates * self.batch_size * self.batch_length
         return trained / max(self.env_steps - self.cfg.prefill, 1)
 
     def reached_target(self) -> bool:
