@@ -19,6 +19,7 @@ from microdreamer.replay import Replay
 from microdreamer.runs import load_checkpoint
 from microdreamer.train import (
     ConfigError,
+    RandomActions,
     TrainConfig,
     Trainer,
     agent_config,
@@ -84,6 +85,31 @@ def test_the_same_seed_trains_the_same_run_on_one_thread(tmp_path):
     assert np.array_equal(batches[0]["action"], batches[1]["action"])
     assert np.array_equal(batches[0]["agent_xy"], batches[1]["agent_xy"])
     assert any(losses[0]) and losses[0] == losses[1]
+
+
+def test_held_prefill_actions_last_their_mean_and_end_with_the_episode():
+    space = gym.spaces.Discrete(8)
+    space.seed(3)
+    held = RandomActions(space, hold=16)
+    starts = np.zeros(4, bool)
+    actions = np.stack([held(starts) for _ in range(4000)])  # (steps, envs)
+    changes = (np.diff(actions, axis=0) != 0).sum()
+    # a fresh draw repeats the old action 1 in 8 times: runs of ~16 / (7/8) ~ 18 steps
+    assert 14 < 4 * 3999 / max(changes, 1) < 24
+    assert set(np.unique(actions)) == set(range(8))  # uniform over the actions
+    # an episode's first step draws afresh (a new action in 7 of 8 envs on average)
+    before = held(starts)
+    after = held(np.ones(4, bool))
+    assert np.array_equal(after, held.actions) and (after != before).sum() >= 1
+    # hold=1: a fresh action every step, drawn exactly as the reference prefill draws them
+    a, b = gym.spaces.Discrete(8), gym.spaces.Discrete(8)
+    a.seed(5)
+    b.seed(5)
+    fresh = RandomActions(a, hold=1)
+    assert all(np.array_equal(fresh(starts), np.stack([b.sample() for _ in range(4)]))
+               for _ in range(50))
+    with pytest.raises(ValueError, match="prefill_hold=0.5 must be >= 1"):
+        RandomActions(space, hold=0.5)
 
 
 def test_replay_records_episode_boundaries(tmp_path):

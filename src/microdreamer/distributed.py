@@ -67,7 +67,15 @@ import torch
 from .agent import Agent, AgentConfig
 from .parallel import AdaptiveRatio
 from .replay import ReplayError
-from .train import Collector, ConfigError, TrainConfig, Trainer, check_config, make_env
+from .train import (
+    Collector,
+    ConfigError,
+    RandomActions,
+    TrainConfig,
+    Trainer,
+    check_config,
+    make_env,
+)
 
 RAY_MISSING = "mode=ray needs Ray: pip install 'microdreamer[ray]'"
 ACTOR_START_TIMEOUT_S = 600.0  # importing torch on a busy node takes a while
@@ -162,6 +170,7 @@ class EnvActor:
         self.recorder = _Recorder(cfg, self.act_space, env_steps)
         self.collector = Collector(self.recorder, self._act)
         self.random_left = 0
+        self.random_actions = RandomActions(self.act_space, cfg.prefill_hold)
         self._seen = 0
 
     def ready(self) -> dict[str, Any]:
@@ -173,7 +182,7 @@ class EnvActor:
     def _act(self, obs: dict[str, np.ndarray], state: Any, is_first: np.ndarray):
         if self.random_left > 0:
             self.random_left -= 1
-            return np.stack([self.act_space.sample() for _ in range(len(is_first))]), state
+            return self.random_actions(is_first), state
         return self.agent.policy(obs, state, is_first)
 
     def collect(self, steps: int, random_steps: int,

@@ -56,6 +56,7 @@ class TrainConfig:
     total_steps: int = 50_000
     train_ratio: float = 64.0                       # replayed steps per env step
     prefill: int = 2_000                            # random-policy env steps before training
+    prefill_hold: float = 1.0                       # mean steps each prefill action is held
     batch_size: int | None = None                   # None: the preset's
     batch_length: int | None = None
     replay_capacity: int = 500_000
@@ -139,6 +140,7 @@ _FIELD_RULES: dict[str, tuple[str, float | None, str]] = {
     "total_steps": ("int", 1, "total_steps=50000"),
     "train_ratio": ("pos_float", 0, "train_ratio=64"),
     "prefill": ("int", 0, "prefill=2000"),
+    "prefill_hold": ("float", 1, "prefill_hold=16"),
     "batch_size": ("int?", 1, "batch_size=16"),
     "batch_length": ("int?", 2, "batch_length=32"),
     "replay_capacity": ("int", 1, "replay_capacity=500000"),
@@ -682,10 +684,11 @@ class Trainer:
     def policy_fn(self, agent: Agent) -> Any:
         """The acting function of the collector: random during prefill, then ``agent``."""
 
+        random_actions = RandomActions(self.act_space, self.cfg.prefill_hold)
+
         def act(obs: dict[str, np.ndarray], state: Any, is_first: np.ndarray):
             if self.env_steps <= self.cfg.prefill and not self.cfg.init_checkpoint:
-                n = len(is_first)
-                return np.stack([self.act_space.sample() for _ in range(n)]), state
+                return random_actions(is_first), state
             return agent.policy(obs, state, is_first)
 
         return act
@@ -806,6 +809,45 @@ class Trainer:
         """Flush and release the replay and the logger."""
         self.replay.close()
         self.logger.close()
+
+
+class RandomActions:
+    """The prefill's random policy: uniform actions of ``act_space`` (seeded by the caller),
+    each held for a number of steps drawn geometric with mean ``hold`` and redrawn when an
+    episode starts; ``hold=1`` is a fresh action every step (the reference's prefill).
+
+    Held actions are temporally extended exploration (Dabney et al., "Temporally-Extended
+    epsilon-Greedy Exploration", ICLR 2021): a swarm under i.i.d. pushes random-walks near
+    its start (on Vascular-v0 the 4,000 prefill steps lie 0.05 of the map from their mean,
+    never at the target), while pushes held ~16 steps carry it 3x as far, so the world
+    model sees the chip and the target before the policy acts (README, "Learning").
+    """
+
+    def __init__(self, act_space: gym.Space, hold: float = 1.0) -> None:
+        if not hold >= 1:
+            raise ValueError(f"prefill_hold={hold!r} must be >= 1 (1: a fresh action every "
+                             "step)")
+        self.act_space, self.hold = act_space, float(hold)
+        self.actions: np.ndarray | None = None
+        self.left = np.zeros(0, np.int64)
+        self.rng: np.random.Generator | None = None
+
+    def __call__(self, is_first: np.ndarray) -> np.ndarray:
+        n = len(is_first)
+        if self.hold == 1:
+            return np.stack([self.act_space.sample() for _ in range(n)])
+        if self.actions is None or len(self.actions) != n:
+            # the durations' own stream, seeded from the action space's (hold=1 leaves
+            # that untouched, so the reference prefill draws exactly as before)
+            self.rng = np.random.default_rng(int(self.act_space.np_random.integers(2**32)))
+            self.actions = np.stack([self.act_space.sample() for _ in range(n)])
+            self.left = self.rng.geometric(1 / self.hold, size=n)
+        for i in range(n):
+            if self.left[i] <= 0 or is_first[i]:
+                self.actions[i] = self.act_space.sample()
+                self.left[i] = self.rng.geometric(1 / self.hold)
+        self.left -= 1
+        return self.actions.copy()
 
 
 class Collector:
