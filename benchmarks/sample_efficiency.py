@@ -43,6 +43,7 @@ from typing import Any
 import gymnasium as gym
 
 from microdreamer.cli import int_at_least
+from microdreamer.train import TrainConfig
 
 try:
     from common import in_fresh_process, parser, write_result
@@ -163,6 +164,7 @@ def run_agent(env: str, seed: int, sched: dict, threads: int, quick: bool,
         summary = run(f"se-{env}-s{seed}", out_dir=runs or Path(tmp), **cfg)
     return row(env, "microdreamer", seed, cfg["env_kwargs"], sched, summary["history"],
                summary["wall_s"], updates=summary["updates"], agent=cfg["agent"],
+               training=recipe_of(cfg),
                preset=cfg.get("preset"), torch_threads=threads)
 
 
@@ -373,15 +375,31 @@ def seeds_of(p: argparse.ArgumentParser, text: str | None, quick: bool,
 
 
 SCHEDULE_KEYS = ("budget", "eval_every", "eval_episodes")
+#: default.yaml's training settings that are part of the agent's recipe (a row's "training")
+RECIPE_KEYS = ("num_envs", "train_ratio", "batch_length", "prefill", "prefill_hold")
+#: what a row that predates its "training" record ran with, where known for certain
+#: (prefill_hold did not exist: a fresh random action every step)
+BEFORE_RECORDED = {"prefill_hold": 1.0}
+
+
+def recipe_of(cfg: dict) -> dict:
+    """``RECIPE_KEYS`` of a run's TrainConfig fields (TrainConfig's defaults where unset)."""
+    full = TrainConfig(**cfg)
+    return {k: getattr(full, k) for k in RECIPE_KEYS}
 
 
 def changed_agent_settings(r: dict, args: argparse.Namespace) -> str:
-    """The agent settings in which a kept microdreamer run differs from the shipped
-    defaults ("" if none): a run of other settings does not measure today's defaults."""
-    now = agent_config(r["env"], r["seed"], schedule(args, r["env"]), 1, args.quick)["agent"]
-    now, then = json.loads(json.dumps(now)), r.get("agent") or {}
-    return ", ".join(f"{k}: {then.get(k)!r} then, {now.get(k)!r} now"
-                     for k in sorted({*now, *then}) if now.get(k) != then.get(k))
+    """The agent settings (and ``RECIPE_KEYS``) in which a kept microdreamer run differs from
+    the shipped defaults ("" if none): a run of other settings does not measure today's
+    defaults."""
+    cfg = agent_config(r["env"], r["seed"], schedule(args, r["env"]), 1, args.quick)
+    now, then = json.loads(json.dumps(cfg["agent"])), r.get("agent") or {}
+    changed = [f"{k}: {then.get(k)!r} then, {now.get(k)!r} now"
+               for k in sorted({*now, *then}) if now.get(k) != then.get(k)]
+    trained, recipe = r.get("training") or BEFORE_RECORDED, recipe_of(cfg)
+    changed += [f"{k}: {trained[k]!r} then, {recipe[k]!r} now" for k in RECIPE_KEYS
+                if k in trained and trained[k] != recipe[k]]
+    return ", ".join(changed)
 
 
 def previous_runs(p: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[list[dict], dict]:

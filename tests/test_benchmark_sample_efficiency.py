@@ -146,13 +146,16 @@ def test_add_to_runs_again_an_agent_run_of_other_settings_than_the_defaults(tmp_
     assert "not kept" not in kept.stdout
     stale = json.loads(first.read_text())
     stale["detail"]["runs"][0]["agent"]["lr"] = 0.5  # as if the defaults changed since
+    stale["detail"]["runs"][0]["training"]["prefill_hold"] = 99.0  # the training's too
     first.write_text(json.dumps(stale))
     rerun = _run("--methods", "microdreamer", "--seeds", "0", "--add-to", str(first),
                  "--out", str(second))
     assert rerun.returncode == 0, rerun.stderr[-2000:]
-    assert "lr: 0.5 then, 0.001 now); not kept" in rerun.stdout
+    assert "lr: 0.5 then, 0.001 now, prefill_hold: 99.0 then" in rerun.stdout
+    assert "not kept" in rerun.stdout
     row = json.loads(second.read_text())["detail"]["runs"][0]
     assert row["agent"] == before["detail"]["runs"][0]["agent"]  # trained again, today's
+    assert row["training"] == before["detail"]["runs"][0]["training"]
 
 
 def test_add_to_keeps_the_finished_runs_and_runs_only_the_rest(tmp_path):
