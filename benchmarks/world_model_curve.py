@@ -35,10 +35,12 @@ KEY = "agent_xy_mae"
 
 
 def one_env(env: str, updates: int, every: int, episodes: int, seed: int, quick: bool,
-            run_dir: Path) -> dict:
+            run_dir: Path, prefill_hold: float | None = None) -> dict:
     """The curve of one env at the default run's settings (its registered env_kwargs)."""
     cfg = preset("default", settings={"env": f"microdreamer/{env}"}, env_kwargs={},
                  seed=seed, run_dir=str(run_dir))
+    if prefill_hold is not None:
+        cfg["prefill_hold"] = prefill_hold
     if quick:
         cfg.update({k: QUICK_RUN[k] for k in ("prefill", "train_ratio")})
     head_start = agent_config(TrainConfig(**cfg)).wm_head_start  # the default's size
@@ -50,6 +52,7 @@ def one_env(env: str, updates: int, every: int, episodes: int, seed: int, quick:
         trainer.close()
     at_head_start = next((p[KEY] for p in result["curve"] if p["updates"] >= head_start), None)
     result.update(env=env, seed=seed, head_start=head_start,
+                  prefill_hold=TrainConfig(**cfg).prefill_hold,
                   updates_to_half_spread=updates_to_learn(result, KEY, 0.5),
                   mae_at_head_start=at_head_start)
     last = result["curve"][-1]
@@ -101,7 +104,12 @@ def main() -> None:
                    help="score every this many updates (default 50; --quick 10)")
     p.add_argument("--episodes", type=int_at_least(1), default=None,
                    help="held-out random-policy episodes (default 8; --quick 1)")
+    p.add_argument("--prefill-hold", type=float, default=None,
+                   help="the prefill's mean action hold (default: default.yaml's)")
     args = p.parse_args()
+    if args.prefill_hold is not None and not args.prefill_hold >= 1:
+        p.error(f"--prefill-hold {args.prefill_hold:g}: give a mean hold >= 1 (1: a fresh "
+                "action every step)")
     envs = [e.strip() for e in args.envs.split(",") if e.strip()]
     unknown = [e for e in envs if e not in ENVS]
     if unknown or not envs:
@@ -119,12 +127,13 @@ def main() -> None:
         for env in envs:
             for seed in seeds:
                 results.append(one_env(env, updates, every, episodes, seed, args.quick,
-                                       Path(tmp) / f"{env}-s{seed}"))
+                                       Path(tmp) / f"{env}-s{seed}", args.prefill_hold))
     headline = {f"{r['env']}/s{r['seed']}": {
         "updates_to_half_spread": r["updates_to_half_spread"],
         "mae_at_head_start": r["mae_at_head_start"], "spread": r["spread"][KEY]}
         for r in results}
     headline["head_start"] = results[0]["head_start"]
+    headline["prefill_hold"] = results[0]["prefill_hold"]
     path = write_result("world_model_curve", args, headline, {"runs": results}, started)
     plot(results, path.with_suffix(".png"))
 

@@ -25,14 +25,15 @@ def test_quick_curve_reports_the_head_start_and_the_constant_guess(tmp_path):
     assert row["spread"] == detail["spread"]["agent_xy_mae"] > 0
     assert row["mae_at_head_start"] == detail["curve"][1]["agent_xy_mae"]  # scored at 10
     assert [p["updates"] for p in detail["curve"]] == [0, 10, 20]
-    assert detail["prefill_steps"] == 200
+    assert detail["prefill_steps"] == 200 and head["prefill_hold"] == 1.0
     assert out.with_suffix(".png").stat().st_size > 0
 
 
-def test_an_unknown_env_is_refused_before_any_run(tmp_path):
+def test_bad_arguments_are_refused_before_any_run(tmp_path):
     out = tmp_path / "world_model_curve.json"
-    run = subprocess.run([sys.executable, SCRIPT, "--quick", "--envs", "Maze-v9",
-                          "--out", str(out)],
-                         capture_output=True, text=True, timeout=120, cwd=ROOT)
-    assert run.returncode == 2 and "--envs Maze-v9: unknown Maze-v9" in run.stderr
-    assert "Traceback" not in run.stderr and not out.exists()
+    for argv, message in ((["--envs", "Maze-v9"], "--envs Maze-v9: unknown Maze-v9"),
+                          (["--prefill-hold", "0"], "--prefill-hold 0: give a mean hold >= 1")):
+        run = subprocess.run([sys.executable, SCRIPT, "--quick", *argv, "--out", str(out)],
+                             capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert run.returncode == 2 and message in run.stderr
+        assert "Traceback" not in run.stderr and not out.exists()
