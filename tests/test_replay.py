@@ -101,8 +101,13 @@ def test_respect_episodes():
 def test_not_enough_data_error():
     r = Replay(None, chunk_size=8, batch_length=10)
     fill(r, 9, envs=2)
+    # 18 steps in all, yet no env's stream holds a 10-step window
+    assert len(r) == 18 and not r.holds_window()
     with pytest.raises(ReplayError, match="windows of 10 steps"):
         r.sample(1)
+    fill(r, 1, envs=1)  # env 0's tenth step (its count restarts: any step will do)
+    assert r.holds_window() and r.sample(1)["agent_xy"].shape[:2] == (1, 10)
+    assert not r.holds_window(11)
 
 
 def test_add_batch_matches_add():

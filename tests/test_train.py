@@ -112,6 +112,13 @@ def test_held_prefill_actions_last_their_mean_and_end_with_the_episode():
         RandomActions(space, hold=0.5)
 
 
+def test_training_waits_for_a_whole_window_in_one_env(tmp_path):
+    # 8 envs reach a 4-step prefill together: 32 steps in the replay, 4 per env, no 8-step
+    # window to sample (this used to stop the run with a ReplayError traceback)
+    summary = train(micro_cfg(tmp_path, num_envs=8, prefill=4, total_steps=120))
+    assert summary["env_steps"] == 120 and summary["updates"] > 0
+
+
 def test_replay_records_episode_boundaries(tmp_path):
     cfg = micro_cfg(tmp_path, total_steps=120, train_ratio=0.5)
     train(cfg)

@@ -326,7 +326,8 @@ def world_model_curve(trainer: Trainer, updates: int, every: int = 50, episodes:
     agent, cfg = trainer.agent, trainer.cfg
     collector = Collector(trainer, trainer.policy_fn(agent))
     try:
-        while trainer.env_steps < cfg.prefill or len(trainer.replay) < trainer.batch_length:
+        while trainer.env_steps < cfg.prefill or \
+                not trainer.replay.holds_window(trainer.batch_length):
             collector.step()
     finally:
         collector.close()

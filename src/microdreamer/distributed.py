@@ -395,7 +395,7 @@ def _learn(ray: Any, trainer: Trainer, fleet: _Fleet, progress: Any | None, sync
             drain(60.0)  # keep the steps already taken
             break
         after_prefill = trainer.env_steps >= cfg.prefill
-        trainable = after_prefill and len(replay) >= trainer.batch_length
+        trainable = after_prefill and replay.holds_window(trainer.batch_length)
         held = trainable and sampleable and trainer.achieved_ratio() < controller.min_ratio
         now = time.perf_counter()
         for a in sorted(idle):

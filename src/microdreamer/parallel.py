@@ -107,8 +107,8 @@ def run_parallel(trainer: Any, progress: Any | None = None, sync_every: int = 10
                 break
             if tick is not None:
                 tick(trainer)
-            ready = trainer.env_steps >= cfg.prefill and len(trainer.replay) >= \
-                trainer.batch_length
+            ready = trainer.env_steps >= cfg.prefill and \
+                trainer.replay.holds_window(trainer.batch_length)
             if not ready or trainer.achieved_ratio() > controller.target:
                 time.sleep(poll_s)
                 waits["learner_pause_s"] += poll_s

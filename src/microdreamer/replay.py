@@ -683,6 +683,16 @@ class Replay:
     def __len__(self) -> int:
         return self._len
 
+    def holds_window(self, length: int | None = None) -> bool:
+        """True once some env stream holds a window of ``length`` steps (default
+        ``batch_length``) that ``sample`` can draw. The steps of all streams together can
+        reach ``length`` long before that (8 envs of 2 steps are 16 steps, no 16-step
+        window)."""
+        T = self.batch_length if length is None else length
+        with self._lock:
+            return any(len(self._update_valid(s, T, self.respect_episodes))
+                       for s in self._streams.values())
+
     @property
     def num_steps_added(self) -> int:
         """Steps added by ``add`` over this replay's life (resumed sessions included)."""

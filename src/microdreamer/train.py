@@ -775,7 +775,7 @@ class Trainer:
             n = self.collector.step()
             if tick is not None:
                 tick(self)
-            if self.env_steps >= cfg.prefill and len(self.replay) >= self.batch_length:
+            if self.env_steps >= cfg.prefill and self.replay.holds_window(self.batch_length):
                 metrics = self.run_head_start(progress) or metrics
                 owed += self.updates_due(n)
                 while owed >= 1.0:
