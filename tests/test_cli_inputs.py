@@ -240,6 +240,8 @@ BAD = [
     (["agent.wm_head_start=soon"], "agent.wm_head_start='soon' is not an integer: e.g. "
                                    "agent.wm_head_start=0 or prefill"),
     (["agent.wm_head_start=-5"], "wm_head_start=-5 must be a whole number of updates"),
+    (["prefill_hold=0.5"], "prefill_hold=0.5 must be >= 1: e.g. prefill_hold=16"),
+    (["prefill_hold=long"], "prefill_hold='long' is not a number: e.g. prefill_hold=16"),
     (["agent.vector_scale=minmax"], "vector_scale must be 'bounds' or 'symlog'"),
     (["env_kwargs.max_step=3"], "env_kwargs.max_step is not an option of "
                                 "microdreamer/Maze-v0 (did you mean env_kwargs.max_steps?)"),
