@@ -820,7 +820,8 @@ class RandomActions:
     epsilon-Greedy Exploration", ICLR 2021): a swarm under i.i.d. pushes random-walks near
     its start (on Vascular-v0 the 4,000 prefill steps lie 0.05 of the map from their mean,
     never at the target), while pushes held ~16 steps carry it 3x as far, so the world
-    model sees the chip and the target before the policy acts (README, "Learning").
+    model sees more of the chip before the policy acts. Measured on six tasks it did not
+    learn them faster than fresh actions (README, "Learning"): an option, not the default.
     """
 
     def __init__(self, act_space: gym.Space, hold: float = 1.0) -> None:
