@@ -32,6 +32,10 @@ Four checks on fresh episodes of the agent's own (sampled) policy:
   collapsed onto that action, not a plan: how the shipped defaults collected 1,000-4,500
   env steps after the random prefill on every registered env (README, "Learning").
 
+:func:`world_model_curve` asks the reconstruction question over training instead: how
+many world-model updates on the random prefill alone it takes to learn each key (the
+head start's size; ``benchmarks/world_model_curve.py``).
+
 This is how the maze's learning problem was found (``README`` and the issue notes): at a
 reconstruction scale of 1 the vector model kept ~6 px of position and imagined returns
 correlated with real ones at ~0.1.
