@@ -64,7 +64,9 @@ def _auc(inside: np.ndarray, outside: np.ndarray) -> float | None:
     """P(a score of ``inside`` > one of ``outside``), ties counted half (Mann-Whitney U)."""
     if not len(inside) or not len(outside):
         return None
-    return float(mannwhitneyu(inside, outside).statistic / (len(inside) * len(outside)))
+    with np.errstate(invalid="ignore"):  # all ties: the p-value's variance is 0, U is fine
+        u = mannwhitneyu(inside, outside).statistic
+    return float(u / (len(inside) * len(outside)))
 
 
 def _episode(agent: Agent, env: gym.Env, seed: int, keep_at: set[int],
