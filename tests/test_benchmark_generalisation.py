@@ -14,6 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import generalisation  # noqa: E402
+from common import LAB_CHIPS  # noqa: E402
 
 from microdreamer.envs import MicroRobotEnv  # noqa: E402
 
@@ -32,6 +33,12 @@ def test_family_holds_out_distinct_mazes_of_known_sizes():
     assert len(set(walls.values())) == len(walls)
 
 
+needs_chips = pytest.mark.skipif(not (LAB_CHIPS / "maze_1.png").is_file(),
+                                 reason="../shared/data/chips (the lab's chip maps) is not "
+                                        "beside this checkout")
+
+
+@needs_chips
 def test_the_lab_chips_join_the_family_with_the_last_held_out():
     seen, unseen = generalisation.chip_members("maze_1, 4_squares,maze_2", holdout=1)
     assert [generalisation.label(s) for s in seen] == ["maze_1", "4_squares"]
@@ -49,6 +56,7 @@ def test_bad_size_is_refused():
         generalisation.parse_size("3by2")
 
 
+@needs_chips
 def test_quick_run_as_written(tmp_path):
     # README: python benchmarks/generalisation.py (here its --quick smoke form)
     out = tmp_path / "generalisation.json"
