@@ -52,7 +52,7 @@ def one_env(env: str, updates: int, every: int, episodes: int, seed: int, quick:
         trainer.close()
     at_head_start = next((p[KEY] for p in result["curve"] if p["updates"] >= head_start), None)
     result.update(env=env, seed=seed, head_start=head_start,
-                  prefill_hold=TrainConfig(**cfg).prefill_hold,
+                  prefill_hold=trainer.cfg.prefill_hold,
                   updates_to_half_spread=updates_to_learn(result, KEY, 0.5),
                   mae_at_head_start=at_head_start)
     last = result["curve"][-1]
